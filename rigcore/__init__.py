@@ -12,7 +12,7 @@ import hashlib
 import os
 from pathlib import Path
 
-_COMPILED_MODULES = ("model.py", "gains.py", "path.py", "cascade.py", "sim.py", "roa.py", "footprint.py")
+_COMPILED_MODULES = ("model.py", "gains.py", "path.py", "cascade.py", "lab.py", "sim.py", "roa.py", "footprint.py")
 
 
 def _numba_cache_dir() -> str:

@@ -23,6 +23,7 @@ from numba import njit, prange
 from .cascade import ctrl_array, wrap_pi
 from .config import RigConfig
 from .gains import load_schedule
+from .lab import NO_EFFECTS, LabEffects
 from .model import veh_array
 from .path import REVERSE, make_path
 from .sim import N_REC, ST_SETTLED, ST_TIMEOUT, simulate
@@ -79,7 +80,7 @@ class RoaResult:
 
 @njit(cache=True, parallel=True)
 def _sweep(p0s, veh, xy, cum_s, seg_dir, leg_first, leg_last, grid, Ltab, ctrl, dt, substeps, every,
-           max_ticks, jk, settle, tol):
+           max_ticks, jk, settle, tol, effects):
     n = p0s.shape[0]
     status = np.empty(n, dtype=np.int64)
     ok = np.zeros(n, dtype=np.bool_)
@@ -87,7 +88,7 @@ def _sweep(p0s, veh, xy, cum_s, seg_dir, leg_first, leg_last, grid, Ltab, ctrl, 
     for i in prange(n):
         rec = np.empty((0, N_REC))
         st, _, fin = simulate(p0s[i], veh, xy, cum_s, seg_dir, leg_first, leg_last, grid, Ltab, ctrl, dt,
-                              substeps, every, max_ticks, jk, jk, settle, noise, rec)
+                              substeps, every, max_ticks, jk, jk, settle, noise, rec, effects, 0)
         status[i] = st
         if st == ST_SETTLED:
             ok[i] = True
@@ -97,7 +98,8 @@ def _sweep(p0s, veh, xy, cum_s, seg_dir, leg_first, leg_last, grid, Ltab, ctrl, 
     return status, ok
 
 
-def region_of_attraction(cfg: RigConfig, spec: RoaSpec = RoaSpec()) -> RoaResult:
+def region_of_attraction(cfg: RigConfig, spec: RoaSpec = RoaSpec(), effects: LabEffects | None = None) -> RoaResult:
+    """Fig. 6: which initial (beta3, beta2) converge to the straight line; ``effects`` adds the lab's faults."""
     sched = load_schedule(cfg.vehicle, cfg.lq)
     dt = 1.0 / cfg.sim.lq_rate_hz
     b = np.linspace(-spec.max_deg, spec.max_deg, spec.grid)
@@ -117,6 +119,7 @@ def region_of_attraction(cfg: RigConfig, spec: RoaSpec = RoaSpec()) -> RoaResult
         p0s, veh_array(cfg.vehicle), path.xy, path.cum_s, path.seg_dir, path.leg_first, path.leg_last,
         sched.alpha_e_rad, sched.L, ctrl, dt, cfg.sim.plant_substeps, cfg.sim.pursuit_every, max_ticks,
         math.radians(spec.jackknife_deg), settle, tol,
+        NO_EFFECTS if effects is None else effects.array(cfg.sim.lq_rate_hz),
     )
     wall = time.perf_counter() - t0
     return RoaResult(spec, b, b, ok.reshape(B3.shape), status.reshape(B3.shape), wall)

@@ -11,6 +11,7 @@ import numpy as np
 from .cascade import ctrl_array
 from .config import RigConfig
 from .gains import GainSchedule, load_schedule
+from .lab import NO_EFFECTS, LabEffects
 from .model import veh_array
 from .path import Path
 from .scenario import Scenario
@@ -63,7 +64,9 @@ def prepare(sc: Scenario, cfg: RigConfig, schedule: GainSchedule | None = None) 
 
 
 def run_prepared(pr: Prepared, *, noise: np.ndarray | None = None, record: bool = True,
-                 settle: np.ndarray | None = None, p0: np.ndarray | None = None) -> SimResult:
+                 settle: np.ndarray | None = None, p0: np.ndarray | None = None,
+                 effects: LabEffects | None = None, seed: int = 0) -> SimResult:
+    """One closed-loop run; ``effects`` adds the lab's non-idealities, their draws seeded by ``seed``."""
     rec = np.empty((pr.max_ticks + 1 if record else 0, N_REC))
     t0 = time.perf_counter()
     status, rows, final = simulate(
@@ -71,6 +74,7 @@ def run_prepared(pr: Prepared, *, noise: np.ndarray | None = None, record: bool 
         pr.path.leg_last, pr.schedule.alpha_e_rad, pr.schedule.L, pr.ctrl, pr.dt_s, pr.substeps,
         pr.pursuit_every, pr.max_ticks, pr.beta3_lim_rad, pr.beta2_lim_rad,
         NO_SETTLE if settle is None else settle, NO_NOISE if noise is None else noise, rec,
+        NO_EFFECTS if effects is None else effects.array(1.0 / pr.dt_s), seed,
     )
     wall = time.perf_counter() - t0
     return SimResult(STATUS_NAMES[status], rec[:rows], np.asarray(final), wall)

@@ -21,6 +21,10 @@ from .cascade import (
     M_AE, M_B2E, M_B3D, M_B3E, M_DPATH, M_GX, M_GY, M_LEG, M_S, M_SIZE, M_THE,
     cascade_reset, controller_tick, wrap_pi,
 )
+from .lab import (
+    E_HEADING_NOISE_RAD, E_POSE_DELAY_TICKS, E_POSE_EVERY, E_POSE_NOISE_M, E_SENSOR_NOISE_RAD, E_SENSOR_QUANT_RAD,
+    E_STEER_HALF_PLAY_RAD, E_STEER_LAG_S, E_STEER_RATE_RAD_S, S_SIZE, sense_angle, steer_step,
+)
 from .model import propagate
 
 STATUS_NAMES = ("goal", "jackknife", "timeout", "settled")
@@ -37,14 +41,16 @@ N_REC = len(REC_COLUMNS)
 @njit(cache=True)
 def simulate(
     p0, veh, xy, cum_s, seg_dir, leg_first, leg_last, grid, Ltab, ctrl,
-    dt, substeps, pursuit_every, max_ticks, beta3_lim, beta2_lim, settle, noise, rec,
+    dt, substeps, pursuit_every, max_ticks, beta3_lim, beta2_lim, settle, noise, rec, effects, seed,
 ):
     """Run the closed loop from ``p0``.
 
     ``noise`` (K, 5) is added to the state the controller measures at tick k < K (seeded outside, so
     the rig's mocap and this loop can draw the same numbers). ``rec`` is (max_ticks + 1, N_REC) or has
     zero rows for no recording. ``settle`` = ``[y3_m, theta3_rad, beta3_rad, beta2_rad]`` tolerances,
-    negative to disable. Returns ``(status, rows, final_state)``.
+    negative to disable. ``effects`` (layout ``rigcore.lab.E_*``) adds the lab's non-idealities, their
+    random draws from numba's generator seeded with ``seed``; all zero, the loop is the ideal one and
+    draws nothing. Returns ``(status, rows, final_state)``.
     """
     p = p0.copy()
     mem = np.zeros(M_SIZE)
@@ -54,11 +60,39 @@ def simulate(
     status = ST_TIMEOUT
     k = 0
     rows = 0
+    lag, rate, half_play = effects[E_STEER_LAG_S], effects[E_STEER_RATE_RAD_S], effects[E_STEER_HALF_PLAY_RAD]
+    quant, angle_noise = effects[E_SENSOR_QUANT_RAD], effects[E_SENSOR_NOISE_RAD]
+    pos_noise, heading_noise = effects[E_POSE_NOISE_M], effects[E_HEADING_NOISE_RAD]
+    if angle_noise > 0.0 or pos_noise > 0.0 or heading_noise > 0.0:
+        np.random.seed(seed)
+    delay = int(effects[E_POSE_DELAY_TICKS])
+    pose_every = max(1, int(effects[E_POSE_EVERY]))
+    # the measured poses of the last delay + 1 ticks; before the start the vehicle stood at p0
+    hist = np.empty((delay + 1, 3))
+    for i in range(delay + 1):
+        hist[i, 0], hist[i, 1], hist[i, 2] = p[0], p[1], p[2]
+    seen = np.array([p[0], p[1], p[2]])
+    steer = np.zeros(S_SIZE)
     while True:
         if nk > 0 and k < nk:
             m0, m1, m2, m3, m4 = p[0] + noise[k, 0], p[1] + noise[k, 1], p[2] + noise[k, 2], p[3] + noise[k, 3], p[4] + noise[k, 4]
         else:
             m0, m1, m2, m3, m4 = p[0], p[1], p[2], p[3], p[4]
+        if pos_noise > 0.0:
+            m0 += pos_noise * np.random.standard_normal()
+            m1 += pos_noise * np.random.standard_normal()
+        if heading_noise > 0.0:
+            m2 += heading_noise * np.random.standard_normal()
+        if quant > 0.0 or angle_noise > 0.0:
+            m3 = sense_angle(m3, quant, angle_noise)
+            m4 = sense_angle(m4, quant, angle_noise)
+        if delay > 0 or pose_every > 1:
+            j = k % (delay + 1)
+            hist[j, 0], hist[j, 1], hist[j, 2] = m0, m1, m2
+            if k % pose_every == 0 and k >= delay:
+                i = (k - delay) % (delay + 1)  # written at tick k - delay
+                seen[0], seen[1], seen[2] = hist[i, 0], hist[i, 1], hist[i, 2]
+            m0, m1, m2 = seen[0], seen[1], seen[2]
         jack = abs(p[3]) >= beta3_lim or abs(p[4]) >= beta2_lim
         alpha = 0.0
         v = 0.0
@@ -103,7 +137,8 @@ def simulate(
         if k >= max_ticks:
             status = ST_TIMEOUT
             break
-        propagate(p, alpha, v, dt, substeps, veh)
+        wheel = steer_step(steer, alpha, dt, lag, rate, half_play, veh[4])
+        propagate(p, wheel, v, dt, substeps, veh)
         k += 1
     return status, rows, p
 

@@ -45,6 +45,7 @@ import msgspec
 import numpy as np
 
 from rigcore.cascade import M_AE, M_B2E, M_B3E, M_DIR, M_LB2, M_LB3, M_SIZE, lq_update
+from rigcore.lab import S_SERVO, S_SIZE, S_WHEEL, steer_step
 from rigcore.model import propagate
 
 from . import codec, contract
@@ -58,6 +59,8 @@ class FaultConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     """Total play of the steering linkage: the wheels lag the servo by up to half of it [deg]."""
     steer_rate_dps: float = 0.0
     """Slew limit of the steering servo, 0 = none [deg/s]."""
+    steer_lag_ms: float = 0.0
+    """Time constant of the steering servo's first-order response, 0 = none [ms]."""
     sensor_quant_deg: float = 0.0
     """Resolution of the angle sensors, 0 = exact (HiTechnic: 1 deg) [deg]."""
     sensor_noise_deg: float = 0.0
@@ -82,7 +85,7 @@ class FaultConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     """Battery drop [mV/min]."""
 
     def __post_init__(self) -> None:
-        for name in ("steer_backlash_deg", "steer_rate_dps", "sensor_quant_deg", "sensor_noise_deg",
+        for name in ("steer_backlash_deg", "steer_rate_dps", "steer_lag_ms", "sensor_quant_deg", "sensor_noise_deg",
                      "rtt_min_ms", "rtt_max_ms", "reset_duration_s", "disconnect_duration_s",
                      "battery_drain_mv_per_min"):
             v = getattr(self, name)
@@ -245,27 +248,27 @@ class BrickProgram:
 
 
 class Steering:
-    """Steering servo with a slew limit, then a linkage with backlash, then the mechanical limit."""
+    """Steering servo with a first-order lag and a slew limit, then a linkage with backlash, then the
+    mechanical limit: :func:`rigcore.lab.steer_step`, the compiled simulator's steering."""
 
-    def __init__(self, rate_rad_s: float, backlash_rad: float, limit_rad: float):
+    def __init__(self, lag_s: float, rate_rad_s: float, backlash_rad: float, limit_rad: float):
+        self.lag_s = lag_s
         self.rate = rate_rad_s
         self.half_play = backlash_rad / 2.0
         self.limit = limit_rad
-        self.servo_rad = 0.0
-        self.wheel_rad = 0.0
+        self.st = np.zeros(S_SIZE)
+
+    @property
+    def servo_rad(self) -> float:
+        return float(self.st[S_SERVO])
+
+    @property
+    def wheel_rad(self) -> float:
+        return float(self.st[S_WHEEL])
 
     def step(self, target_rad: float, dt_s: float) -> float:
         """Move towards ``target_rad`` for ``dt_s``; returns the wheel angle [rad]."""
-        d = target_rad - self.servo_rad
-        if self.rate > 0:
-            d = min(max(d, -self.rate * dt_s), self.rate * dt_s)
-        self.servo_rad += d
-        if self.servo_rad - self.wheel_rad > self.half_play:
-            self.wheel_rad = self.servo_rad - self.half_play
-        elif self.wheel_rad - self.servo_rad > self.half_play:
-            self.wheel_rad = self.servo_rad + self.half_play
-        self.wheel_rad = min(max(self.wheel_rad, -self.limit), self.limit)
-        return self.wheel_rad
+        return steer_step(self.st, target_rad, dt_s, self.lag_s, self.rate, self.half_play, self.limit)
 
 
 # --- transports -------------------------------------------------------------------------------
@@ -462,7 +465,8 @@ class BrickEmulator:
         self.stats = EmulatorStats()
         self.deframer = codec.Deframer()
         self.mailboxes = [collections.deque() for _ in range(codec.MAILBOXES)]
-        self.steering = Steering(math.radians(self.f.steer_rate_dps), math.radians(self.f.steer_backlash_deg), veh[4])
+        self.steering = Steering(self.f.steer_lag_ms / 1000.0, math.radians(self.f.steer_rate_dps),
+                                 math.radians(self.f.steer_backlash_deg), veh[4])
         self.v_mps = 0.0
         self.tick_s = 0.0
         self.program: BrickProgram | None = None
@@ -717,10 +721,12 @@ class BrickEmulator:
                             self.battery_mv(), self._outbox)
             if prog.tripped and not was_tripped:
                 self.stats.watchdog_trips += 1
-            target, self.v_mps = out.alpha_rad, out.v_mps
+            self.v_mps = out.v_mps
+            alpha = self.steering.step(out.alpha_rad, dt)
         else:
-            target, self.v_mps = self.steering.servo_rad, 0.0
-        alpha = self.steering.step(target, dt)
+            # no program, motors off: the steering stays where it is
+            self.v_mps = 0.0
+            alpha = self.steering.wheel_rad
         # the plant moves on the wheel angle and speed actually applied over the tick
         propagate(self.p, alpha, self.v_mps, dt, self.substeps, self.veh)
         self.tick_s = now + dt
