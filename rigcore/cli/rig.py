@@ -1,4 +1,4 @@
-"""``rig``: engineering tools on the core (gain schedule, closed-loop simulation, region of attraction).
+"""``rig``: engineering tools on the core (gain schedule, closed-loop simulation, sweeps, region of attraction).
 
 Every verb takes ``--config FILE`` (default ``rig_config/default.toml``) and ``--set key=value``
 (rig config sections ``vehicle``, ``lq``, ``sim``; scenario sections for ``sim``).
@@ -99,11 +99,14 @@ def cmd_sim(args) -> int:
     pr = prepare(sc, cfg)
     # the sim mocap's noise, drawn as the rig's mocap service draws it (same seed, same order)
     noise = controller_noise(sim_mocap_config(cfg), seed, pr.max_ticks + 1)
-    res = run_prepared(pr, noise=noise)
+    effects = _lab_effects(cfg) if args.lab else None
+    res = run_prepared(pr, noise=noise, effects=effects, seed=seed)
     states = res.rec[:, 1:6]
-    nominal = run_prepared(pr).rec[:, 1:6] if noise is not None else None
+    nominal = run_prepared(pr).rec[:, 1:6] if noise is not None or effects is not None else None
     summary = summarise(sc, cfg.vehicle, res.status, res.rec[:, 0], states, nominal_states=nominal)
     summary["seed"] = seed
+    if effects is not None:
+        summary["lab_effects"] = {n: getattr(effects, n) for n in effects.__struct_fields__}
     summary["sim_time_s"] = res.sim_time_s
     summary["wall_s"] = time.perf_counter() - t0
     if args.out:
@@ -112,6 +115,39 @@ def cmd_sim(args) -> int:
         print(json.dumps(summary))
     else:
         _print_summary(summary)
+    return 0
+
+
+def _lab_effects(cfg):
+    """The emulated lab's faults of ``cfg`` as compiled-loop effects (the mapping lives with the drivers)."""
+    from drivers.lab import lab_effects
+
+    return lab_effects(cfg)
+
+
+def cmd_sweep(args) -> int:
+    from ..sweep import SweepSpec, format_table, parse_axis, run_sweep
+
+    spec = SweepSpec(
+        scenario=args.scenario, axes=[parse_axis(a) for a in args.vary], config=args.config,
+        seeds=list(range(args.seed0, args.seed0 + args.seeds)), base=parse_set(args.set),
+        effects_of=_lab_effects if args.lab else None,
+    )
+
+    def progress(i: int, n: int) -> None:
+        if not args.json and sys.stderr.isatty():
+            sys.stderr.write(f"\r{i}/{n} combinations")
+            sys.stderr.flush()
+
+    out = run_sweep(spec, progress)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        if sys.stderr.isatty():
+            sys.stderr.write("\n")
+        print(f"sweep {args.scenario}{' with the lab effects' if args.lab else ''}: "
+              f"{len(out['rows'])} combinations x {len(spec.seeds)} seeds in {out['wall_s']:.1f} s")
+        print(format_table(out))
     return 0
 
 
@@ -150,7 +186,7 @@ def cmd_roa(args) -> int:
 
     cfg, _ = _load(args, False)
     spec = RoaSpec(grid=args.grid, max_deg=args.max_deg)
-    res = region_of_attraction(cfg, spec)
+    res = region_of_attraction(cfg, spec, _lab_effects(cfg) if args.lab else None)
     if args.png:
         from ..roa import plot_roa
 
@@ -196,12 +232,24 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scenario", help="name in scenarios/ or a TOML path")
     s.add_argument("--out", help="write the trajectory (.csv or .npz)")
     s.add_argument("--seed", type=int, help="seed of the mocap noise draws (default: the scenario's)")
+    s.add_argument("--lab", action="store_true",
+                   help="add the emulated lab's faults (services.nxt_emulator, services.qtm_emulator) to the loop")
     s.set_defaults(fn=cmd_sim)
+    w = sub.add_parser("sweep", help="closed-loop runs over every combination of some keys, several seeds")
+    _common(w)
+    w.add_argument("scenario", help="name in scenarios/ or a TOML path")
+    w.add_argument("--vary", action="append", default=[], metavar="KEY=V1,V2,...", required=True,
+                   help="a config or scenario key and its values (repeat for a grid)")
+    w.add_argument("--seeds", type=int, default=1, help="seeds per combination")
+    w.add_argument("--seed0", type=int, default=0, help="first seed")
+    w.add_argument("--lab", action="store_true", help="with the emulated lab's faults, as rig sim --lab")
+    w.set_defaults(fn=cmd_sweep)
     r = sub.add_parser("roa", help="region of attraction over initial (beta3, beta2), as Fig. 6")
     _common(r)
     r.add_argument("--grid", type=int, default=31, help="grid points per axis")
     r.add_argument("--max-deg", type=float, default=90.0, help="grid spans +-this for beta3 and beta2 [deg]")
     r.add_argument("--png", help="write the map as a PNG")
+    r.add_argument("--lab", action="store_true", help="with the emulated lab's faults, as rig sim --lab")
     r.set_defaults(fn=cmd_roa)
     add_passthrough(sub, (("qtm-emulator", "Qualisys RT protocol emulator on 127.0.0.1"),
                        ("nxt-emulator", "LEGO NXT brick emulator on a pty or TCP port")), cmd_passthrough)
