@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import tomllib
 
-from drivers.nxt.emulator import build_config
+from drivers.nxt.emulator import build_config, fault_presets
 from rigcore.config import CONFIG_DIR, load_rig_config
 
 
@@ -17,8 +17,8 @@ def test_paper_lab_is_default_plus_emulator_faults():
     load_rig_config(CONFIG_DIR / "paper_lab.toml")
 
 
-def test_paper_lab_faults_reach_the_brick_emulator_on_top_of_the_paper_preset():
+def test_paper_lab_is_the_paper_preset_plus_late_positions():
     cfg = load_rig_config(CONFIG_DIR / "paper_lab.toml")
     emu = build_config(dict(cfg.services["nxt_emulator"]))
-    assert emu.faults.steer_backlash_deg == 10.0 and emu.faults.steer_rate_dps == 60.0
-    assert emu.faults.rtt_min_ms == 30.0 and emu.faults.rtt_max_ms == 80.0  # from the preset
+    assert emu.faults == fault_presets()["paper"]
+    assert cfg.services["qtm_emulator"]["faults"] == {"latency_ms": 600.0}

@@ -1,0 +1,223 @@
+"""The lab's non-idealities in the compiled loop (rigcore.lab, drivers/lab.py, rig sweep) and the paper's
+lab finding they reproduce: Lr = 0.4 m tracks the eight better than 0.5 m in the ideal loop, and
+oscillates with the lab's faults, where 0.5 m tracks.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from drivers.lab import lab_effects, pose_rate_hz
+from drivers.nxt.emulator import Steering
+from rigcore.cascade import Cascade
+from rigcore.cli.rig import main as rig_main
+from rigcore.config import CONFIG_DIR, ConfigError, load_rig_config, parse_set
+from rigcore.lab import S_SERVO, S_SIZE, S_WHEEL, LabEffects, steer_step
+from rigcore.runner import prepare, run_prepared
+from rigcore.scenario import load_scenario
+from rigcore.sweep import SweepSpec, parse_axis, run_sweep
+
+pytestmark = pytest.mark.usefixtures("core_cache_env")
+
+PAPER_LAB = CONFIG_DIR / "paper_lab.toml"
+DT = 0.01
+LIMIT = math.radians(44.0)
+
+
+# --- steering ----------------------------------------------------------------------------------------
+
+targets = st.lists(st.floats(-1.0, 1.0), min_size=1, max_size=60)
+
+
+@settings(max_examples=60, deadline=None)
+@given(targets, st.floats(0.1, 10.0), st.floats(0.0, 0.3))
+def test_steering_obeys_slew_limit_play_and_mechanical_limit(seq, rate, play):
+    s = np.zeros(S_SIZE)
+    for target in seq:
+        servo_before = s[S_SERVO]
+        wheel = steer_step(s, target, DT, 0.0, rate, play / 2.0, LIMIT)
+        assert abs(s[S_SERVO] - servo_before) <= rate * DT + 1e-12
+        assert abs(wheel) <= LIMIT
+        if abs(s[S_SERVO]) < LIMIT - play / 2.0:
+            assert abs(s[S_SERVO] - wheel) <= play / 2.0 + 1e-12
+
+
+def test_a_reversal_inside_the_play_leaves_the_wheels_where_they_are():
+    s = np.zeros(S_SIZE)
+    half = math.radians(5.0)
+    for _ in range(100):
+        steer_step(s, 0.3, DT, 0.0, 0.0, half, LIMIT)
+    wheel = s[S_WHEEL]
+    assert wheel == pytest.approx(0.3 - half)
+    for _ in range(100):
+        assert steer_step(s, 0.3 - 1.5 * half, DT, 0.0, 0.0, half, LIMIT) == wheel
+    steer_step(s, 0.3 - 2.5 * half, DT, 0.0, 0.0, half, LIMIT)
+    assert s[S_WHEEL] == pytest.approx(wheel - 0.5 * half)
+
+
+def test_servo_lag_is_first_order():
+    s = np.zeros(S_SIZE)
+    lag = 0.2
+    for _ in range(int(round(lag / DT))):
+        steer_step(s, 0.5, DT, lag, 0.0, 0.0, LIMIT)
+    assert s[S_WHEEL] == pytest.approx(0.5 * (1 - math.exp(-1)), rel=1e-9)
+
+
+def test_ideal_steering_passes_the_command_exactly():
+    s = np.zeros(S_SIZE)
+    for target in (0.1, -0.3, 0.123456789, 1.0):
+        assert steer_step(s, target, DT, 0.0, 0.0, 0.0, LIMIT) == min(target, LIMIT)
+
+
+def test_the_brick_emulator_steers_with_the_compiled_steering():
+    a, b = Steering(0.05, 2.0, 0.1, LIMIT), np.zeros(S_SIZE)
+    for k in range(200):
+        target = 0.4 * math.sin(k / 15.0)
+        assert a.step(target, DT) == steer_step(b, target, DT, 0.05, 2.0, 0.05, LIMIT)
+
+
+# --- the loop ----------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def short(rig_cfg, schedule):
+    sc = load_scenario("eight", parse_set(["path.laps=1"]))
+    return prepare(sc, rig_cfg, schedule)
+
+
+def test_effects_that_change_nothing_leave_the_loop_bit_for_bit(short):
+    ideal = run_prepared(short)
+    for eff in (LabEffects(), LabEffects(pose_rate_hz=100.0), LabEffects(pose_latency_ms=4.0)):
+        np.testing.assert_array_equal(run_prepared(short, effects=eff, seed=3).rec, ideal.rec)
+
+
+@pytest.mark.parametrize("latency_ms, rate_hz", [(250.0, 0.0), (120.0, 10.0), (0.0, 20.0)])
+def test_pursuit_sees_positions_that_old_and_fresh_angles(short, latency_ms, rate_hz):
+    """Replaying the recorded states through a fresh cascade, fed the positions of tick
+    ``last_update - delay`` and the angles of tick k (quantised), gives the recorded steering exactly."""
+    eff = LabEffects(pose_latency_ms=latency_ms, pose_rate_hz=rate_hz, sensor_quant_deg=1.0)
+    res = run_prepared(short, effects=eff)
+    rec = res.rec
+    delay = int(round(latency_ms / 10.0))
+    every = int(round(100.0 / rate_hz)) if rate_hz else 1
+    q = math.radians(1.0)
+    c = Cascade(short.path, short.schedule, short.veh, short.ctrl)
+    seen = rec[0, 1:4]
+    n = len(rec) - 1
+    for k in range(n):
+        if k % every == 0 and k >= delay:
+            seen = rec[k - delay, 1:4]
+        b3, b2 = q * round(rec[k, 4] / q), q * round(rec[k, 5] / q)
+        alpha, v, _ = c.tick(k, short.pursuit_every, seen[0], seen[1], seen[2], b3, b2)
+        assert alpha == rec[k, 6] and v == rec[k, 7], f"tick {k}"
+    assert res.status == "goal"
+
+
+def test_sensor_and_pose_noise_follow_the_seed(short):
+    eff = LabEffects(sensor_noise_deg=0.5, pose_noise_m=0.002, heading_noise_deg=0.2)
+    a, b, c = (run_prepared(short, effects=eff, seed=s) for s in (1, 1, 2))
+    np.testing.assert_array_equal(a.rec, b.rec)
+    assert not np.array_equal(a.rec, c.rec)
+
+
+def test_effects_reject_negative_values():
+    with pytest.raises(ValueError, match="steer_lag_ms"):
+        LabEffects(steer_lag_ms=-1.0)
+    with pytest.raises(ValueError, match="pose_latency_ms"):
+        LabEffects(pose_latency_ms=math.nan)
+
+
+# --- one config for the emulators and the compiled loop ---------------------------------------------
+
+
+def test_lab_effects_are_the_emulators_faults():
+    cfg = load_rig_config(PAPER_LAB, parse_set([
+        "services.nxt_emulator.faults.steer_lag_ms=40", "services.qtm_emulator.faults.noise_pos_mm=2",
+        "services.mocap.qtm.rate=frequency:50",
+    ]))
+    e = lab_effects(cfg)
+    qtm_latency = cfg.services["qtm_emulator"]["faults"]["latency_ms"]
+    assert e.pose_latency_ms == qtm_latency + (30.0 + 80.0) / 4.0  # plus the preset's mean one-way Bluetooth
+    assert (e.steer_backlash_deg, e.steer_rate_dps, e.steer_lag_ms) == (3.0, 180.0, 40.0)
+    assert (e.sensor_quant_deg, e.sensor_noise_deg) == (1.0, 0.3)
+    assert e.pose_rate_hz == 50.0 and e.pose_noise_m == 0.002
+
+
+def test_stream_rates():
+    assert pose_rate_hz(100.0, "allframes") == 100.0
+    assert pose_rate_hz(100.0, "frequency:200") == 100.0
+    assert pose_rate_hz(100.0, "FrequencyDivisor:4") == 25.0
+
+
+def test_a_wrong_fault_key_is_named():
+    cfg = load_rig_config(PAPER_LAB, parse_set(["services.qtm_emulator.faults.latency=5"]))
+    with pytest.raises(ConfigError, match=r"services\.qtm_emulator\.faults.*latency"):
+        lab_effects(cfg)
+
+
+# --- the paper's lab finding ------------------------------------------------------------------------
+
+
+def test_lab_finding_lookahead_0_4_oscillates_where_0_5_tracks():
+    """Section VII-B: the simulation's Lr = 0.4 m was unstable in the lab, 0.5 m tracked (mean 1.67 cm,
+    max 4.15 cm). Without the lab's faults 0.4 m tracks better than 0.5 m; with rig_config/paper_lab.toml
+    the order flips: 0.4 m oscillates (errors twice as large, the lap maxima grow after the first lap)
+    while 0.5 m stays at the paper's level, lap after lap."""
+
+    def sweep(lab: bool) -> dict:
+        spec = SweepSpec("eight", [parse_axis("controller.lookahead_m=0.4,0.5")], seeds=[0, 1],
+                         config=str(PAPER_LAB), effects_of=lab_effects if lab else None)
+        return {row["set"]["controller.lookahead_m"]: row for row in run_sweep(spec)["rows"]}
+
+    ideal, lab = sweep(False), sweep(True)
+    assert ideal[0.4]["mean_cm"] < ideal[0.5]["mean_cm"] < 0.5
+    for row in lab.values():
+        assert row["status"] == {"goal": 2}
+    assert lab[0.4]["mean_cm"] > 1.5 * lab[0.5]["mean_cm"]
+    assert lab[0.4]["max_cm"] > 1.5 * lab[0.5]["max_cm"]
+    assert 1.0 < lab[0.5]["mean_cm"] < 2.5 and lab[0.5]["max_cm"] < 6.0
+    for run in lab[0.4]["runs"]:
+        first, later = run["lap_max_cm"][0], run["lap_max_cm"][1:]
+        assert min(later) > 1.3 * first
+    for run in lab[0.5]["runs"]:
+        assert max(run["lap_max_cm"]) < 1.2 * min(run["lap_max_cm"])
+
+
+def test_rig_sweep_cli_tabulates_and_names_bad_input(capsys):
+    argv = ["sweep", "straight_reverse", "--vary", "controller.lookahead_m=0.4,0.6", "--seeds", "2", "--json"]
+    assert rig_main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [r["set"]["controller.lookahead_m"] for r in out["rows"]] == [0.4, 0.6]
+    assert all(len(r["runs"]) == 2 and r["status"] == {"goal": 2} for r in out["rows"])
+    assert rig_main(["sweep", "straight_reverse", "--vary", "controller.lookahead_m"]) == 2
+    assert "expected KEY=V1,V2" in capsys.readouterr().err
+    assert rig_main(["sweep", "straight_reverse", "--vary", "controler.lookahead_m=1,2"]) == 2
+    assert "unknown section 'controler'" in capsys.readouterr().err
+
+
+def test_rig_sim_lab_reports_its_effects(capsys):
+    assert rig_main(["sim", "park_between_trailers", "--config", str(PAPER_LAB), "--lab", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["lab_effects"]["pose_latency_ms"] > 600.0
+    assert out["status"] == "goal"
+    assert rig_main(["sim", "park_between_trailers", "--json"]) == 0
+    assert "lab_effects" not in json.loads(capsys.readouterr().out)
+
+
+def test_the_slew_limited_servo_shrinks_the_region_of_attraction():
+    """The paper preset's 180 deg/s servo cannot reverse fast enough from some starts the ideal
+    actuator recovers from (straight_reverse's 20/10 deg is one): no start converges only with it."""
+    from rigcore.roa import RoaSpec, region_of_attraction
+
+    cfg = load_rig_config(PAPER_LAB)
+    spec = RoaSpec(grid=15)
+    ideal = region_of_attraction(cfg, spec)
+    lab = region_of_attraction(cfg, spec, LabEffects(steer_rate_dps=180.0))
+    assert lab.converged.sum() < ideal.converged.sum()
+    assert not np.any(lab.converged & ~ideal.converged)
