@@ -99,6 +99,8 @@ class Progress:
         self.stream = stream
         self.tty = stream.isatty()
         self.last = 0.0
+        self.t0_ns = 0
+        """Stamp of the run's start: 0 in lockstep (simulated time), the wall clock at start in realtime."""
 
     def update(self, st: msgs.ControllerState | None, force: bool = False) -> None:
         if not self.enabled or st is None:
@@ -108,7 +110,7 @@ class Progress:
             return
         self.last = now
         err = f"{st.tracking_error_m * 100:5.1f} cm" if st.tracking_error_m >= 0 else "  n/a"
-        line = (f"t = {st.stamp_ns / 1e9:7.2f} s  {st.mode:8s} s = {st.s_m:6.2f} / {st.path_length_m:.2f} m  "
+        line = (f"t = {(st.stamp_ns - self.t0_ns) / 1e9:7.2f} s  {st.mode:8s} s = {st.s_m:6.2f} / {st.path_length_m:.2f} m  "
                 f"error {err}  beta3 {math.degrees(st.beta3_rad):6.1f} deg  alpha {math.degrees(st.alpha_rad):6.1f} deg")
         if self.tty:
             self.stream.write("\r" + line + "   ")
@@ -311,6 +313,8 @@ def run(opts: RunOptions) -> tuple[int, Path | None]:
 
         period_ns = int(round(1e9 / cfg.sim.lq_rate_hz))
         max_ticks = int(math.ceil(sc.timeout_s() * cfg.sim.lq_rate_hz))
+        if clock != "lockstep":
+            progress.t0_ns = rig_now_ns()
         control("arm")
         control("start")
         last_state: msgs.ControllerState | None = None

@@ -259,3 +259,20 @@ def test_lockstep_with_seeded_mocap_noise_equals_rig_sim_with_the_same_seed(tmp_
     for body in ("trailer", "dolly", "truck"):
         for k in ("mean_cm", "max_cm"):
             assert abs(s[body][k] - ref[body][k]) <= 1e-7, (body, k)
+
+
+def test_progress_line_counts_from_the_start_of_the_run():
+    """Realtime stamps are wall-clock times: the line shows time since the start, not since 1970."""
+    from rigcore.orchestrator import Progress
+
+    buf = io.StringIO()
+    p = Progress(True, stream=buf)
+    p.t0_ns = 1_797_096_000_000_000_000
+    st = msgs.ControllerState(
+        stamp_ns=p.t0_ns + 12_500_000_000, seq=0, mode="RUNNING", tick=1250, alpha_rad=0.0, v_mps=-0.2,
+        beta3_rad=0.0, beta2_rad=0.0, beta3d_rad=0.0, beta3e_rad=0.0, alpha_e_rad=0.0, beta2e_rad=0.0,
+        theta_e_rad=0.0, look_x_m=0.0, look_y_m=0.0, s_m=2.5, path_length_m=6.0, tracking_error_m=0.01,
+        leg=0, mocap_age_ms=1.0, loop_lateness_ms=0.0, overruns=0,
+    )
+    p.update(st, force=True)
+    assert buf.getvalue().startswith("t =   12.50 s  RUNNING")
