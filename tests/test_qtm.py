@@ -30,6 +30,7 @@ from drivers.mocap import MOCAP_SOURCES
 from drivers.qtm import protocol as p
 from drivers.qtm.emulator import EmulatorFaults, EmulatorThread, QtmEmulatorConfig
 from drivers.qtm.feeds import ScenarioFeed, StaticFeed, TruthFeed
+from drivers.qtm.clock import SourceClock
 from drivers.qtm.source import QtmConfig, QualisysSource, expected_step, parse_parameters
 from rigcore import msgs
 from rigcore.bus import BusConfig, Publisher, free_tcp_port, host_router, open_session, subscribe
@@ -311,7 +312,7 @@ def test_source_frames_carry_qtm_stamps_frame_numbers_and_mapped_poses(emulator,
     numbers = [f.frame_number for f in frames]
     assert numbers == list(range(numbers[0], numbers[0] + len(frames)))
     for f in frames:
-        assert f.source == "qtm" and not f.lost and f.stamp_ns == f.recv_stamp_ns
+        assert f.source == "qtm" and not f.lost and f.stamp_ns <= f.recv_stamp_ns
         # the QTM stamp is the capture time since the measurement started; the host received it after that
         age_ns = f.recv_stamp_ns - (epoch_ns + f.source_stamp_us * 1000)
         assert 0 <= age_ns < 1e9
@@ -681,3 +682,64 @@ def test_mocap_service_without_a_qtm_server_exits_naming_host_and_port():
             run(ctx, StopFlag(install=False))
     finally:
         router.close()
+
+
+# --- QTM's clock on the host ----------------------------------------------------------------------
+
+
+def test_source_clock_maps_capture_times_by_the_fastest_frame():
+    clock = SourceClock(window_s=10.0)
+    offset_ns = 5_000_000_000
+    latencies_ms = [8, 3, 12, 3, 40, 5]
+    stamps = []
+    for i, lat in enumerate(latencies_ms):
+        src_us = 10_000 * i
+        stamps.append(clock.stamp(src_us, src_us * 1000 + offset_ns + lat * 1_000_000))
+    # after the 3 ms frame, every capture time is exact up to that smallest latency
+    for i, st in enumerate(stamps[1:], start=1):
+        assert st == 10_000_000 * i + offset_ns + 3_000_000
+    assert stamps[0] == offset_ns + 8_000_000  # the first frame knows only itself
+
+
+def test_source_clock_sees_a_stall_and_a_growing_latency_but_not_a_steady_one():
+    clock = SourceClock(window_s=30.0, latency_floor_ms=2.0)
+    ages_ms = []
+    recv = 0
+    for i in range(300):  # 3 s at 100 Hz: steady 250 ms, then a 0.5 s stall released at once, then steady
+        src_us = 10_000 * i
+        recv = src_us * 1000 + 250_000_000
+        if 100 <= i < 150:
+            recv = 150 * 10_000_000 + 250_000_000
+        ages_ms.append((recv - clock.stamp(src_us, recv)) / 1e6)
+    assert max(ages_ms[:100]) == pytest.approx(2.0)  # the floor only: a steady latency is invisible
+    assert ages_ms[100] == pytest.approx(502.0) and ages_ms[149] == pytest.approx(12.0)
+    assert max(ages_ms[150:]) == pytest.approx(2.0)
+
+
+def test_source_clock_forgets_old_minima_and_restarts_when_time_goes_back():
+    clock = SourceClock(window_s=1.0)
+    clock.stamp(0, 1_000_000_000)  # a 0-latency frame at t = 1 s host
+    # 2 s later, frames 10 ms late: the 0-latency minimum is out of the window
+    assert clock.stamp(2_000_000, 3_010_000_000) == 3_010_000_000
+    assert clock.stamp(2_010_000, 3_020_000_000) == 3_020_000_000
+    # a new measurement: QTM's time starts again
+    assert clock.stamp(0, 3_030_000_000) == 3_030_000_000 and clock.resets == 1
+    with pytest.raises(ValueError, match="window_s"):
+        SourceClock(window_s=0.0)
+
+
+def test_source_stamps_a_steady_latency_as_fresh_and_a_stalled_burst_as_old(emulator, source):
+    """Emulated QTM 200 ms late throughout, and a 0.4 s stall at 1 s: the held-back frames arrive in a
+    burst whose stamps are up to the stall older than their receive time, so the stale-mocap guard acts."""
+    emu = emulator(_emu_cfg(faults=EmulatorFaults(latency_ms=200.0, stall_at_s=1.0, stall_s=0.4)))
+    src = source(_src_cfg(emu.port))
+    src.wait_until(lambda s: s.frames >= 250, TIMEOUT_S)
+    frames = src.frames(0, 0, 0)
+    epoch_ns = emu.emulator.epoch_ns
+    true_ms = np.array([(f.recv_stamp_ns - epoch_ns - f.source_stamp_us * 1000) / 1e6 for f in frames])
+    ages_ms = np.array([(f.recv_stamp_ns - f.stamp_ns) / 1e6 for f in frames])
+    assert np.median(true_ms) > 190.0  # the frames really were late
+    steady = true_ms < 250.0
+    assert np.percentile(ages_ms[steady], 90) < 30.0
+    assert ages_ms.max() > 300.0  # the first frames of the burst
+    assert [f.frame_number for f in frames] == sorted(f.frame_number for f in frames)

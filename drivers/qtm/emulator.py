@@ -47,7 +47,8 @@ frame is not sent: a frame-number gap), ``occlusion_prob`` and ``occluded`` (bod
 (the capture rate changes; Camera Settings Changed event), ``restart_at_s`` + ``restart_down_s``
 (every connection dropped and the port closed; back after the down time as a new measurement,
 frame numbers from 1), ``pause_at_s`` + ``pause_s`` (capture stopped, then started again),
-``drop_rate_2d`` / ``out_of_sync_rate`` (the per-mille health values reported). Times are seconds
+``stall_at_s`` + ``stall_s`` (frames captured but held back, then sent in a burst: a network or
+processing stall), ``drop_rate_2d`` / ``out_of_sync_rate`` (the per-mille health values reported). Times are seconds
 since the emulator started. QTM timestamps are microseconds since the measurement started; the
 measurement's start on the host wall clock is :attr:`QtmEmulator.epoch_ns`.
 """
@@ -132,6 +133,10 @@ class EmulatorFaults(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
     """When the capture stops (Capture Stopped event, NoMoreData) [s since start]."""
     pause_s: float = 1.0
     """How long the capture stays stopped before it starts again [s]."""
+    stall_at_s: float | None = None
+    """When the stream stalls: frames are captured but held back [s since start]."""
+    stall_s: float = 1.0
+    """How long a stall lasts; the held-back frames then arrive in a burst, in order [s]."""
     drop_rate_2d: int = 0
     """2D drop rate reported in every frame [per mille]."""
     out_of_sync_rate: int = 0
@@ -142,11 +147,11 @@ class EmulatorFaults(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"{name}: {v} is not a probability in [0, 1]")
-        for name in ("noise_pos_mm", "noise_heading_deg", "latency_ms", "restart_down_s", "pause_s"):
+        for name in ("noise_pos_mm", "noise_heading_deg", "latency_ms", "restart_down_s", "pause_s", "stall_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"{name}: must be >= 0, got {v}")
-        for name in ("rate_change_at_s", "restart_at_s", "pause_at_s"):
+        for name in ("rate_change_at_s", "restart_at_s", "pause_at_s", "stall_at_s"):
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"{name}: must be >= 0, got {v}")
@@ -500,12 +505,13 @@ class _Connection(asyncio.Protocol):
             return send
         return True
 
-    def offer(self, frame: _Frame, capture_hz: float, latency_s: float) -> None:
+    def offer(self, frame: _Frame, capture_hz: float, send_at: float | None) -> None:
+        """Send ``frame`` now, or at loop time ``send_at`` (absolute, so later captures go out later)."""
         if not self.streaming or not self.wants(capture_hz):
             return
         data = frame.packet(self.components)
-        if latency_s > 0.0:
-            asyncio.get_running_loop().call_later(latency_s, self._write_frame, data)
+        if send_at is not None:
+            asyncio.get_running_loop().call_at(send_at, self._write_frame, data)
         else:
             self._write_frame(data)
 
@@ -727,9 +733,14 @@ class QtmEmulator:
             return
         frame = _Frame(self.frame_number, (now_ns - self.epoch_ns) // 1000, bodies, f.drop_rate_2d, f.out_of_sync_rate)
         self.latest = frame
-        latency_s = f.latency_ms / 1000.0
+        send_at = None
+        if f.latency_ms > 0.0:
+            send_at = self._t0 + t_s + f.latency_ms / 1000.0
+        if f.stall_at_s is not None and f.stall_at_s <= t_s < f.stall_at_s + f.stall_s:
+            # held back to the stall's end; 1 ms per second of stall keeps the burst in capture order
+            send_at = self._t0 + f.stall_at_s + f.stall_s + f.latency_ms / 1000.0 + (t_s - f.stall_at_s) * 1e-3
         for c in list(self.clients):
-            c.offer(frame, self.capture_hz, latency_s)
+            c.offer(frame, self.capture_hz, send_at)
         self.changed()
 
     def parameters_xml(self, version: tuple[int, int], blocks: list[str]) -> str:
@@ -882,6 +893,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--restart-down", type=float, default=None, dest="restart_down_s", metavar="S")
     f.add_argument("--pause-at", type=float, default=None, dest="pause_at_s", metavar="S")
     f.add_argument("--pause", type=float, default=None, dest="pause_s", metavar="S")
+    f.add_argument("--stall-at", type=float, default=None, dest="stall_at_s", metavar="S")
+    f.add_argument("--stall", type=float, default=None, dest="stall_s", metavar="S")
     f.add_argument("--drop-rate-2d", type=int, default=None, dest="drop_rate_2d", help="reported [per mille]")
     f.add_argument("--out-of-sync-rate", type=int, default=None, dest="out_of_sync_rate", help="reported [per mille]")
     return ap

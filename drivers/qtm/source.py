@@ -9,9 +9,10 @@ Every data packet becomes one :class:`~rigcore.msgs.MocapFrame`:
   ``trailer``, ``dolly``, ``truck``; positions mm -> m; heading by the convention of
   :mod:`drivers.qtm.protocol` (``atan2(R21, R11)``, or from Qualisys-standard Euler angles); a body
   with any NaN is ``tracked=False`` with ``None`` pose fields, never a pose;
-* ``frame_number`` and ``source_stamp_us`` are QTM's; ``stamp_ns`` = ``recv_stamp_ns`` is the host
-  wall clock when the packet arrived (the rig clock in realtime, which the controller's stale-mocap
-  guard compares against); ``residual_mm`` from the ``Res`` components (0 otherwise); the 2D drop and
+* ``frame_number`` and ``source_stamp_us`` are QTM's; ``recv_stamp_ns`` is the host wall clock (the
+  rig clock in realtime) when the packet arrived; ``stamp_ns`` is the frame's capture time on that
+  clock, estimated from QTM's timestamps (:mod:`drivers.qtm.clock`), so the controller's stale-mocap
+  guard sees frames that were held back; ``residual_mm`` from the ``Res`` components (0 otherwise); the 2D drop and
   out-of-sync rates [per mille] from the component header.
 
 Frame gaps: a jump of the frame number beyond the stream's step (1 for ``AllFrames``, ``n`` for
@@ -50,6 +51,7 @@ from qtm_rt.protocol import QRTCommandException
 from drivers.mocap import FrameSink
 from rigcore import msgs
 
+from .clock import SourceClock
 from .protocol import COMPONENT_NAMES, has_residual, heading_from_euler_deg, heading_from_matrix, is_euler
 
 log = logging.getLogger(__name__)
@@ -106,6 +108,10 @@ class QtmConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields
     """A streaming connection without a frame for this long is lost [s]."""
     require_z_up: bool = True
     """Refuse a QTM project whose ``The_3D/AxisUpwards`` is not ``+Z`` (the planar heading needs it)."""
+    clock_window_s: float = 30.0
+    """Window of the QTM-to-host clock estimate (:mod:`drivers.qtm.clock`) [s]."""
+    latency_floor_ms: float = 0.0
+    """Smallest capture-to-receive latency of the lab's system, measured once; added to every frame's age [ms]."""
 
     def __post_init__(self) -> None:
         if not self.host:
@@ -127,10 +133,12 @@ class QtmConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields
         if not _RATE.match(self.rate.lower()) or self.rate.lower() in ("frequency:0", "frequencydivisor:0"):
             raise ValueError(f"rate: {self.rate!r}; expected allframes, frequency:N or frequencydivisor:N (N >= 1)")
         for name in ("connect_timeout_s", "command_timeout_s", "startup_timeout_s", "reconnect_initial_s",
-                     "reconnect_max_s", "silence_timeout_s"):
+                     "reconnect_max_s", "silence_timeout_s", "clock_window_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be > 0, got {v}")
+        if not (math.isfinite(self.latency_floor_ms) and self.latency_floor_ms >= 0):
+            raise ValueError(f"latency_floor_ms: must be >= 0, got {self.latency_floor_ms}")
         if self.reconnect_initial_s > self.reconnect_max_s:
             raise ValueError(f"reconnect_initial_s: {self.reconnect_initial_s} exceeds "
                              f"reconnect_max_s {self.reconnect_max_s}")
@@ -245,6 +253,7 @@ class QualisysSource:
         self._last_fn: int | None = None
         self._last_ts_us = 0
         self._last_frame_mono = 0.0
+        self._source_clock = SourceClock(cfg.clock_window_s, cfg.latency_floor_ms)
         self._is_lost = True  # nothing streamed yet: the first frame is not a recovery
         self._capture_stopped = False
 
@@ -422,6 +431,7 @@ class QualisysSource:
         self._index = {role: names.index(name) for role, name in cfg.bodies.items()}
         self._step = expected_step(cfg.stream_rate, capture_hz)
         self._last_fn = None
+        self._source_clock.reset()
         self._capture_stopped = False
         self._last_frame_mono = time.monotonic()
         with self._cond:
@@ -452,8 +462,9 @@ class QualisysSource:
         elif event in (QRTEvent.EventConnected, QRTEvent.EventCaptureStarted, QRTEvent.EventRTfromFileStarted):
             self._capture_stopped = False
             self._last_frame_mono = time.monotonic()
-            # a new measurement numbers its frames afresh
+            # a new measurement numbers its frames afresh and starts its clock again
             self._last_fn = None
+            self._source_clock.reset()
 
     def _on_packet(self, packet: QRTPacket) -> None:
         recv_ns = self._clock_ns()
@@ -508,7 +519,7 @@ class QualisysSource:
             self.stats.untracked += untracked
         self._last_ts_us = packet.timestamp
         return msgs.MocapFrame(
-            stamp_ns=recv_ns, seq=0, source="qtm", frame_number=fn, source_stamp_us=packet.timestamp,
+            stamp_ns=self._source_clock.stamp(packet.timestamp, recv_ns), seq=0, source="qtm", frame_number=fn, source_stamp_us=packet.timestamp,
             recv_stamp_ns=recv_ns, bodies=bodies, drop_rate_2d=float(info.drop_rate),
             out_of_sync_rate=float(info.out_of_sync_rate),
         )
