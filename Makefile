@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS := 1
 
-.PHONY: demo test bench venv clean
+.PHONY: demo test bench lab-finding lab-finding-emulated venv clean
 
 venv: $(STAMP)
 
@@ -23,6 +23,21 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m bench
+
+# The paper's lab finding (docs/drivers.md): Lr 0.4 oscillates, 0.5 tracks, with rig_config/paper_lab.toml.
+# In the compiled loop (seconds), without and with the lab's faults:
+lab-finding: $(STAMP)
+	$(BIN)/rig sweep eight --config rig_config/paper_lab.toml --seeds 4 --vary controller.lookahead_m=0.4,0.5
+	$(BIN)/rig sweep eight --config rig_config/paper_lab.toml --seeds 4 --vary controller.lookahead_m=0.4,0.5 --lab
+
+# Through both emulators in real time (two five-lap runs, about 6 min each), then one report of both:
+lab-finding-emulated: $(STAMP)
+	mkdir -p .cache
+	$(BIN)/scenario run eight --mocap qtm --vehicle nxt --config rig_config/paper_lab.toml \
+	    --set controller.lookahead_m=0.4 | tail -n 1 > .cache/lab_finding_runs; true
+	$(BIN)/scenario run eight --mocap qtm --vehicle nxt --config rig_config/paper_lab.toml \
+	    --set controller.lookahead_m=0.5 | tail -n 1 >> .cache/lab_finding_runs; true
+	$(BIN)/scenario report $$(cat .cache/lab_finding_runs) --out runs/lab_finding
 
 clean:
 	rm -rf $(VENV) .cache runs
