@@ -66,14 +66,20 @@ def test_each_fault_kind_leaves_a_trace_in_the_recording(tmp_path):
         'services.qtm_emulator.faults.occluded=["dolly"]',
         "services.qtm_emulator.faults.noise_pos_mm=2.0",
         "services.nxt_emulator.faults.loss_prob=0.05",
+        # every 2.5 s: some fall into the 9 s run however long the services take to start
+        "services.qtm_emulator.faults.stall_at_s=1.0",
+        "services.qtm_emulator.faults.stall_s=0.35",
+        "services.qtm_emulator.faults.stall_every_s=2.5",
     ]
     code, run_dir = run(RunOptions(scenario="tests/data/short_reverse.toml", mocap="qtm", vehicle="nxt",
                                    runs_root=tmp_path, progress=False, overrides=sets,
                                    services=("logger", "vehicle", "mocap", "controller")))
     assert code in (0, 1), (run_dir / "summary.json").read_text()
-    frames, tel, truth, statuses = [], [], [], {}
+    frames, tel, truth, statuses, events = [], [], [], {}, []
     for r in read_messages(run_dir / "run.mcap"):
         m = r.message
+        if isinstance(m, msgs.RunEvent):
+            events.append(m)
         if isinstance(m, msgs.MocapFrame) and not m.lost:
             frames.append(m)
         elif isinstance(m, msgs.VehicleTelemetry):
@@ -105,3 +111,8 @@ def test_each_fault_kind_leaves_a_trace_in_the_recording(tmp_path):
     # steering backlash: the wheels (truth) differ from the servo the brick reports
     ta = np.interp([t.stamp_ns for t in tel], tt, [t.alpha_rad for t in truth])
     assert np.max(np.abs(ta - np.array([t.alpha_rad for t in tel]))) > math.radians(0.5)
+    # stall: the held-back frames arrive stamped with their capture time, and the controller held
+    held_ms = np.array([(f.recv_stamp_ns - f.stamp_ns) / 1e6 for f in frames])
+    assert held_ms.max() > 250.0 and np.median(held_ms) < 20.0
+    assert any(e.source == "controller" and "RUNNING -> HOLD (stale_mocap)" in e.detail for e in events)
+    assert any(e.source == "controller" and e.detail.startswith("HOLD -> RUNNING") for e in events)

@@ -28,7 +28,7 @@ from qtm_rt.protocol import QRTCommandException
 
 from drivers.mocap import MOCAP_SOURCES
 from drivers.qtm import protocol as p
-from drivers.qtm.emulator import EmulatorFaults, EmulatorThread, QtmEmulatorConfig
+from drivers.qtm.emulator import EmulatorFaults, EmulatorThread, QtmEmulator, QtmEmulatorConfig
 from drivers.qtm.feeds import ScenarioFeed, StaticFeed, TruthFeed
 from drivers.qtm.clock import SourceClock
 from drivers.qtm.source import QtmConfig, QualisysSource, expected_step, parse_parameters
@@ -743,3 +743,12 @@ def test_source_stamps_a_steady_latency_as_fresh_and_a_stalled_burst_as_old(emul
     assert np.percentile(ages_ms[steady], 90) < 30.0
     assert ages_ms.max() > 300.0  # the first frames of the burst
     assert [f.frame_number for f in frames] == sorted(f.frame_number for f in frames)
+
+
+def test_repeated_stalls_and_their_validation():
+    f = EmulatorFaults(stall_at_s=1.0, stall_s=0.3, stall_every_s=2.0)
+    emu = QtmEmulator(_emu_cfg(faults=f), StaticFeed(KNOWN))
+    starts = [emu._stall_start(t) for t in (0.9, 1.0, 1.29, 1.31, 2.9, 3.1, 5.2, 5.35)]
+    assert starts == [None, 1.0, 1.0, None, None, 3.0, 5.0, None]
+    with pytest.raises(ValueError, match="stall_every_s"):
+        EmulatorFaults(stall_at_s=1.0, stall_s=0.5, stall_every_s=0.5)

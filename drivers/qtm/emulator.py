@@ -47,8 +47,8 @@ frame is not sent: a frame-number gap), ``occlusion_prob`` and ``occluded`` (bod
 (the capture rate changes; Camera Settings Changed event), ``restart_at_s`` + ``restart_down_s``
 (every connection dropped and the port closed; back after the down time as a new measurement,
 frame numbers from 1), ``pause_at_s`` + ``pause_s`` (capture stopped, then started again),
-``stall_at_s`` + ``stall_s`` (frames captured but held back, then sent in a burst: a network or
-processing stall), ``drop_rate_2d`` / ``out_of_sync_rate`` (the per-mille health values reported). Times are seconds
+``stall_at_s`` + ``stall_s`` [+ ``stall_every_s``] (frames captured but held back, then sent in a
+burst: a network or processing stall; repeated if ``stall_every_s`` is set), ``drop_rate_2d`` / ``out_of_sync_rate`` (the per-mille health values reported). Times are seconds
 since the emulator started. QTM timestamps are microseconds since the measurement started; the
 measurement's start on the host wall clock is :attr:`QtmEmulator.epoch_ns`.
 """
@@ -137,6 +137,8 @@ class EmulatorFaults(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
     """When the stream stalls: frames are captured but held back [s since start]."""
     stall_s: float = 1.0
     """How long a stall lasts; the held-back frames then arrive in a burst, in order [s]."""
+    stall_every_s: float | None = None
+    """Repeat the stall this often from ``stall_at_s`` on; None: once [s]."""
     drop_rate_2d: int = 0
     """2D drop rate reported in every frame [per mille]."""
     out_of_sync_rate: int = 0
@@ -155,6 +157,8 @@ class EmulatorFaults(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_f
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"{name}: must be >= 0, got {v}")
+        if self.stall_every_s is not None and not (math.isfinite(self.stall_every_s) and self.stall_every_s > self.stall_s):
+            raise ValueError(f"stall_every_s: must be longer than stall_s {self.stall_s}, got {self.stall_every_s}")
         if (self.rate_change_at_s is None) != (self.rate_change_hz is None):
             raise ValueError("rate_change_at_s and rate_change_hz go together")
         hz = self.rate_change_hz
@@ -704,6 +708,16 @@ class QtmEmulator:
                 self._fault_tasks.add(task)
                 task.add_done_callback(self._fault_tasks.discard)
 
+    def _stall_start(self, t_s: float) -> float | None:
+        """Start of the stall that ``t_s`` falls in [s since start], or None."""
+        f = self.faults
+        if f.stall_at_s is None or t_s < f.stall_at_s:
+            return None
+        start = f.stall_at_s
+        if f.stall_every_s is not None:
+            start += math.floor((t_s - f.stall_at_s) / f.stall_every_s) * f.stall_every_s
+        return start if t_s < start + f.stall_s else None
+
     def _capture_one(self, t_s: float) -> None:
         f = self.faults
         rng = self._rng
@@ -736,9 +750,10 @@ class QtmEmulator:
         send_at = None
         if f.latency_ms > 0.0:
             send_at = self._t0 + t_s + f.latency_ms / 1000.0
-        if f.stall_at_s is not None and f.stall_at_s <= t_s < f.stall_at_s + f.stall_s:
+        stall_from = self._stall_start(t_s)
+        if stall_from is not None:
             # held back to the stall's end; 1 ms per second of stall keeps the burst in capture order
-            send_at = self._t0 + f.stall_at_s + f.stall_s + f.latency_ms / 1000.0 + (t_s - f.stall_at_s) * 1e-3
+            send_at = self._t0 + stall_from + f.stall_s + f.latency_ms / 1000.0 + (t_s - stall_from) * 1e-3
         for c in list(self.clients):
             c.offer(frame, self.capture_hz, send_at)
         self.changed()
@@ -895,6 +910,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--pause", type=float, default=None, dest="pause_s", metavar="S")
     f.add_argument("--stall-at", type=float, default=None, dest="stall_at_s", metavar="S")
     f.add_argument("--stall", type=float, default=None, dest="stall_s", metavar="S")
+    f.add_argument("--stall-every", type=float, default=None, dest="stall_every_s", metavar="S")
     f.add_argument("--drop-rate-2d", type=int, default=None, dest="drop_rate_2d", help="reported [per mille]")
     f.add_argument("--out-of-sync-rate", type=int, default=None, dest="out_of_sync_rate", help="reported [per mille]")
     return ap
