@@ -34,15 +34,19 @@ from .path import Path, lookahead_point, point_at, project_monotone
 M_SIZE = 17
 
 # parameter layout
-C_LR, C_KP, C_B3E_LIM, C_SPEED, C_WINDOW, C_DWELL_TICKS = range(6)
-C_SIZE = 6
+C_LR, C_KP, C_B3E_LIM, C_SPEED, C_WINDOW, C_DWELL_TICKS, C_PREDICT, C_LEAD_S = range(8)
+C_SIZE = 8
+
+# pose-prediction history layout: what one tick measured and commanded
+H_B3, H_B2, H_ALPHA, H_V = range(4)
+H_SIZE = 4
 
 
 def ctrl_array(lookahead_m: float, kp: float, beta3e_limit_rad: float, speed_mps: float, window_m: float,
-               cusp_dwell_ticks: int = 0) -> np.ndarray:
+               cusp_dwell_ticks: int = 0, predict_pose: bool = False, prediction_lead_s: float = 0.0) -> np.ndarray:
     """Pack controller parameters for compiled code (layout ``C_*``)."""
-    return np.array([lookahead_m, kp, beta3e_limit_rad, abs(speed_mps), window_m, float(cusp_dwell_ticks)],
-                    dtype=np.float64)
+    return np.array([lookahead_m, kp, beta3e_limit_rad, abs(speed_mps), window_m, float(cusp_dwell_ticks),
+                     1.0 if predict_pose else 0.0, prediction_lead_s], dtype=np.float64)
 
 
 @njit(cache=True)
@@ -234,6 +238,45 @@ class Cascade:
         return x, y
 
 
+class PosePredictor:
+    """What the controller measured and commanded at each tick, and trailer poses predicted over it.
+
+    For a pose captured at ``stamp_ns``, the commands since then are integrated with :func:`predict_pose`
+    up to ``now_ns`` (each command acts from its tick until the next), then ``lead_s`` further with the
+    newest angles and command. The simulator does the same over its fixed-rate ring
+    (:func:`predict_from_ring`); with a pose captured at the current tick and no lead both give it back.
+    """
+
+    def __init__(self, veh: np.ndarray, capacity: int = 512):
+        self.veh = veh
+        self.t_ns = np.zeros(capacity, dtype=np.int64)
+        self.rows = np.zeros((capacity, H_SIZE))
+        self.n = 0
+        self.head = 0
+
+    def record(self, t_ns: int, b3: float, b2: float, alpha: float, v: float) -> None:
+        i = self.head
+        self.t_ns[i] = t_ns
+        r = self.rows[i]
+        r[H_B3], r[H_B2], r[H_ALPHA], r[H_V] = b3, b2, alpha, v
+        self.head = (i + 1) % self.t_ns.shape[0]
+        self.n = min(self.n + 1, self.t_ns.shape[0])
+
+    def predict(self, x3: float, y3: float, th3: float, stamp_ns: int, now_ns: int, lead_s: float,
+                b3: float, b2: float) -> tuple[float, float, float]:
+        cap = self.t_ns.shape[0]
+        order = (np.arange(self.n) + self.head - self.n) % cap  # oldest first
+        t = self.t_ns[order]
+        ends = np.minimum(np.append(t[1:], now_ns), now_ns)
+        dt = (ends - np.maximum(t, stamp_ns)) / 1e9
+        keep = dt > 0
+        seg = np.column_stack([dt[keep], self.rows[order][keep]])
+        if lead_s > 0.0 and self.n:
+            last = self.rows[order[-1]]
+            seg = np.vstack([seg, [[lead_s, b3, b2, last[H_ALPHA], last[H_V]]]])
+        return predict_pose(x3, y3, th3, np.ascontiguousarray(seg), self.veh)
+
+
 @njit(cache=True)
 def controller_tick(mem, tick, pursuit_every, xy, cum_s, seg_dir, leg_first, leg_last, grid, Ltab, veh, ctrl, x3, y3, th3, b3, b2):
     """One 100 Hz tick of the whole cascade from a measured state: ``(alpha, v, done)``.
@@ -249,3 +292,43 @@ def controller_tick(mem, tick, pursuit_every, xy, cum_s, seg_dir, leg_first, leg
     if tick % pursuit_every == 0 or mem[M_LEG] != leg_before:
         pursuit_update(mem, xy, cum_s, seg_dir, leg_first, leg_last, grid, Ltab, veh, ctrl, x3, y3, th3, b3, b2)
     return lq_update(mem, veh, b3, b2), speed_command(mem, ctrl), False
+
+
+# --- pose prediction -------------------------------------------------------------------------------
+
+
+@njit(cache=True, inline="always")
+def advance_pose(x3, y3, th3, dt, b3, b2, alpha, v, veh):
+    """The trailer pose after ``dt`` [s] by (1)-(3) with beta3, beta2, alpha, v held (midpoint rule)."""
+    g = math.cos(b2) + veh[3] / veh[0] * math.sin(b2) * math.tan(alpha)
+    v3 = v * math.cos(b3) * g
+    w = v * math.sin(b3) * g / veh[2]
+    thm = th3 + 0.5 * w * dt
+    return x3 + v3 * math.cos(thm) * dt, y3 + v3 * math.sin(thm) * dt, th3 + w * dt
+
+
+@njit(cache=True)
+def predict_pose(x3, y3, th3, seg, veh):
+    """Predict a trailer pose forward over the segments ``seg`` (n, 1 + H_SIZE), oldest first: each row
+    ``[dt_s, beta3, beta2, alpha, v]`` is what was measured and commanded over ``dt_s``.
+
+    Pure pursuit on late positions steers for where the trailer was; this brings the pose to now (and
+    ``prediction_lead_ms`` beyond) with the kinematics (1)-(3) and the joint angles, which arrive
+    fresher than positions (sensors on the vehicle). Used by the controller service and, through
+    :func:`predict_from_ring`, by the simulator.
+    """
+    for i in range(seg.shape[0]):
+        x3, y3, th3 = advance_pose(x3, y3, th3, seg[i, 0], seg[i, 1 + H_B3], seg[i, 1 + H_B2],
+                                   seg[i, 1 + H_ALPHA], seg[i, 1 + H_V], veh)
+    return x3, y3, th3
+
+
+@njit(cache=True)
+def predict_from_ring(x3, y3, th3, ring, first, last, dt, veh):
+    """:func:`predict_pose` over the ticks ``first .. last - 1`` of a ring buffer ``ring`` (R, H_SIZE)
+    indexed by tick modulo R, each ``dt`` [s] long (the simulator's fixed-rate history)."""
+    n = ring.shape[0]
+    for j in range(first, last):
+        r = ring[j % n]
+        x3, y3, th3 = advance_pose(x3, y3, th3, dt, r[H_B3], r[H_B2], r[H_ALPHA], r[H_V], veh)
+    return x3, y3, th3

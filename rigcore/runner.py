@@ -42,7 +42,7 @@ def controller_params(sc: Scenario, lq_rate_hz: int) -> np.ndarray:
     """The cascade's parameter array for a scenario (used by ``rig sim`` and the controller service)."""
     c = sc.controller
     return ctrl_array(c.lookahead_m, c.kp, math.radians(c.beta3e_limit_deg), sc.drive.speed_mps, c.search_window_m,
-                      int(round(c.cusp_dwell_s * lq_rate_hz)))
+                      int(round(c.cusp_dwell_s * lq_rate_hz)), c.predict_pose, c.prediction_lead_ms / 1000.0)
 
 
 def prepare(sc: Scenario, cfg: RigConfig, schedule: GainSchedule | None = None) -> Prepared:

@@ -65,6 +65,11 @@ class Controller(_Strict, kw_only=True):
     """Progress search window ahead of the current progress [m]."""
     cusp_dwell_s: float = 0.5
     """At a cusp the vehicle is held at rest this long before it changes direction [s]."""
+    predict_pose: bool = False
+    """Pure pursuit uses the trailer pose predicted forward from its capture to now with (1)-(3), the
+    measured joint angles and the commands sent since: compensates positions that arrive late."""
+    prediction_lead_ms: float = 0.0
+    """With ``predict_pose``: predict this much further, the time a command takes to act (the link) [ms]."""
 
 
 class Limits(_Strict, kw_only=True):
@@ -198,6 +203,7 @@ def validate_scenario(sc: Scenario, source: str) -> None:
     _req(0 < c.beta3e_limit_deg < 90, source, "controller.beta3e_limit_deg", "must be in (0, 90): (13) is singular at 90")
     _req(c.search_window_m > 0, source, "controller.search_window_m", "must be > 0")
     _req(0 <= c.cusp_dwell_s <= 60, source, "controller.cusp_dwell_s", "must be in [0, 60]")
+    _req(0 <= c.prediction_lead_ms <= 2000, source, "controller.prediction_lead_ms", "must be in [0, 2000]")
     lim = sc.limits
     _req(0 < lim.beta3_max_deg <= 180, source, "limits.beta3_max_deg", "must be in (0, 180]")
     _req(0 < lim.beta2_max_deg <= 180, source, "limits.beta2_max_deg", "must be in (0, 180]")

@@ -18,8 +18,8 @@ import numpy as np
 from numba import njit
 
 from .cascade import (
-    M_AE, M_B2E, M_B3D, M_B3E, M_DPATH, M_GX, M_GY, M_LEG, M_S, M_SIZE, M_THE,
-    cascade_reset, controller_tick, wrap_pi,
+    C_LEAD_S, C_PREDICT, H_ALPHA, H_B2, H_B3, H_SIZE, H_V, M_AE, M_B2E, M_B3D, M_B3E, M_DPATH, M_GX, M_GY, M_LEG,
+    M_S, M_SIZE, M_THE, advance_pose, cascade_reset, controller_tick, predict_from_ring, wrap_pi,
 )
 from .lab import (
     E_HEADING_NOISE_RAD, E_POSE_DELAY_TICKS, E_POSE_EVERY, E_POSE_NOISE_M, E_SENSOR_NOISE_RAD, E_SENSOR_QUANT_RAD,
@@ -72,7 +72,14 @@ def simulate(
     for i in range(delay + 1):
         hist[i, 0], hist[i, 1], hist[i, 2] = p[0], p[1], p[2]
     seen = np.array([p[0], p[1], p[2]])
+    seen_tick = 0
     steer = np.zeros(S_SIZE)
+    # pose prediction (controller.predict_pose): what each tick measured and commanded, for the ticks
+    # between a pose's capture and now
+    predict = ctrl[C_PREDICT] > 0.0
+    lead_s = ctrl[C_LEAD_S]
+    ring = np.zeros((delay + pose_every + 1, H_SIZE))
+    last_alpha, last_v = 0.0, 0.0
     while True:
         if nk > 0 and k < nk:
             m0, m1, m2, m3, m4 = p[0] + noise[k, 0], p[1] + noise[k, 1], p[2] + noise[k, 2], p[3] + noise[k, 3], p[4] + noise[k, 4]
@@ -92,7 +99,14 @@ def simulate(
             if k % pose_every == 0 and k >= delay:
                 i = (k - delay) % (delay + 1)  # written at tick k - delay
                 seen[0], seen[1], seen[2] = hist[i, 0], hist[i, 1], hist[i, 2]
+                seen_tick = k - delay
             m0, m1, m2 = seen[0], seen[1], seen[2]
+        else:
+            seen_tick = k
+        if predict:
+            m0, m1, m2 = predict_from_ring(m0, m1, m2, ring, seen_tick, k, dt, veh)
+            if lead_s > 0.0:
+                m0, m1, m2 = advance_pose(m0, m1, m2, lead_s, m3, m4, last_alpha, last_v, veh)
         jack = abs(p[3]) >= beta3_lim or abs(p[4]) >= beta2_lim
         alpha = 0.0
         v = 0.0
@@ -102,6 +116,10 @@ def simulate(
                 mem, k, pursuit_every, xy, cum_s, seg_dir, leg_first, leg_last, grid, Ltab, veh, ctrl,
                 m0, m1, m2, m3, m4,
             )
+        if predict:
+            h = ring[k % ring.shape[0]]
+            h[H_B3], h[H_B2], h[H_ALPHA], h[H_V] = m3, m4, alpha, v
+            last_alpha, last_v = alpha, v
         if record:
             r = rec[rows]
             r[0] = k * dt

@@ -221,3 +221,72 @@ def test_the_slew_limited_servo_shrinks_the_region_of_attraction():
     lab = region_of_attraction(cfg, spec, LabEffects(steer_rate_dps=180.0))
     assert lab.converged.sum() < ideal.converged.sum()
     assert not np.any(lab.converged & ~ideal.converged)
+
+
+# --- pose prediction (controller.predict_pose) -------------------------------------------------------
+
+
+def _history(veh, n_ticks, dt=DT):
+    """A reversing history from the plant: (states, rows of [beta3, beta2, alpha, v] per tick)."""
+    from rigcore.model import propagate
+
+    p = np.array([0.0, 0.0, 0.3, 0.1, -0.05])
+    states, rows = [p.copy()], []
+    for k in range(n_ticks):
+        alpha, v = 0.3 * math.sin(k / 17.0), -0.2
+        rows.append([p[3], p[4], alpha, v])
+        propagate(p, alpha, v, dt, 10, veh)
+        states.append(p.copy())
+    return np.array(states), np.array(rows)
+
+
+def test_prediction_over_the_commands_since_capture_finds_the_pose_now(rig_cfg):
+    from rigcore.cascade import predict_from_ring
+    from rigcore.model import veh_array
+
+    veh = veh_array(rig_cfg.vehicle)
+    states, rows = _history(veh, 60)
+    x, y, th = predict_from_ring(states[0, 0], states[0, 1], states[0, 2], rows, 0, 60, DT, veh)
+    late = math.hypot(states[60, 0] - states[0, 0], states[60, 1] - states[0, 1])
+    assert late > 0.1  # 0.6 s of travel: what the late pose misses
+    assert math.hypot(x - states[60, 0], y - states[60, 1]) < 1e-3
+    assert abs(th - states[60, 2]) < math.radians(0.1)
+
+
+def test_the_service_predictor_equals_the_simulators_ring(rig_cfg):
+    from rigcore.cascade import PosePredictor, predict_from_ring
+    from rigcore.model import veh_array
+
+    veh = veh_array(rig_cfg.vehicle)
+    states, rows = _history(veh, 80)
+    pp = PosePredictor(veh, capacity=64)  # smaller than the history: the ring wraps
+    t0 = 1_700_000_000_000_000_000
+    for k, r in enumerate(rows):
+        pp.record(t0 + k * 10_000_000, *r)
+    k_pose, k_now = 30, 80
+    x0, y0, th0 = states[k_pose, :3]
+    got = pp.predict(x0, y0, th0, t0 + k_pose * 10_000_000, t0 + k_now * 10_000_000, 0.0, 0.0, 0.0)
+    assert got == predict_from_ring(x0, y0, th0, rows, k_pose, k_now, DT, veh)
+    # a pose of now is returned as it is; one older than the history predicts over what is there
+    assert pp.predict(x0, y0, th0, t0 + k_now * 10_000_000, t0 + k_now * 10_000_000, 0.0, 0.0, 0.0) == (x0, y0, th0)
+    oldest = pp.predict(x0, y0, th0, 0, t0 + k_now * 10_000_000, 0.0, 0.0, 0.0)
+    assert oldest == predict_from_ring(x0, y0, th0, rows, k_now - 64, k_now, DT, veh)
+
+
+def test_pose_prediction_takes_the_lab_latency_out_of_the_loop():
+    """With paper_lab.toml's 600 ms old positions, predicting them forward brings Lr = 0.4 m back to
+    the ideal loop's tracking (and 0.5 m too)."""
+    spec = SweepSpec("eight", [parse_axis("controller.lookahead_m=0.4,0.5"),
+                               parse_axis("controller.predict_pose=false,true")],
+                     seeds=[0], config=str(PAPER_LAB), effects_of=lab_effects)
+    rows = {(r["set"]["controller.lookahead_m"], r["set"]["controller.predict_pose"]): r
+            for r in run_sweep(spec)["rows"]}
+    for lr in (0.4, 0.5):
+        assert rows[(lr, True)]["status"] == {"goal": 1}
+        assert rows[(lr, True)]["mean_cm"] < 0.25 * rows[(lr, False)]["mean_cm"]
+    assert rows[(0.4, True)]["mean_cm"] < 0.3 and rows[(0.4, True)]["max_cm"] < 1.5
+
+
+def test_a_wrong_prediction_lead_is_named():
+    with pytest.raises(ConfigError, match=r"controller\.prediction_lead_ms: must be in \[0, 2000\]"):
+        load_scenario("eight", {"controller.prediction_lead_ms": -5.0})

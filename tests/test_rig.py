@@ -276,3 +276,22 @@ def test_progress_line_counts_from_the_start_of_the_run():
     )
     p.update(st, force=True)
     assert buf.getvalue().startswith("t =   12.50 s  RUNNING")
+
+
+def test_lockstep_with_pose_prediction_equals_rig_sim(tmp_path):
+    """The controller service's PosePredictor and the simulator's ring give the same predicted poses."""
+    from rigcore.runner import prepare, run_prepared
+
+    sets = ["controller.predict_pose=true", "controller.prediction_lead_ms=40"]
+    code, run_dir = run(RunOptions(scenario=SHORT, runs_root=tmp_path, progress=False, overrides=sets,
+                                   services=("logger", "vehicle", "mocap", "controller")))
+    assert code in (0, 1)
+    sc = load_scenario(SHORT, {"controller.predict_pose": True, "controller.prediction_lead_ms": 40.0})
+    pr = prepare(sc, load_rig_config())
+    direct = run_prepared(pr)
+    plain = run_prepared(prepare(load_scenario(SHORT), load_rig_config()))
+    _, states = trailer_states_from_mcap(run_dir / "run.mcap")
+    assert states.shape == direct.rec[:, 1:6].shape
+    assert np.max(np.abs(states - direct.rec[:, 1:6])) <= 1e-9
+    n = min(len(plain.rec), len(direct.rec))
+    assert np.max(np.abs(direct.rec[:n, 1:6] - plain.rec[:n, 1:6])) > 1e-5  # the lead acts

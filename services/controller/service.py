@@ -10,6 +10,10 @@ Modes: IDLE -arm-> ARMED -start-> RUNNING -> DONE (goal) | HOLD | STOPPED.
 Guards: mocap older than ``stale_mocap_ms`` (100 ms) or lost -> HOLD (speed 0); still stale after
 ``hold_to_stop_ms`` -> STOPPED; fresh again within it -> RUNNING. |beta3| or |beta2| at the scenario's
 jackknife limit -> STOPPED. On SIGTERM a stop command is published before the process exits.
+
+With the scenario's ``controller.predict_pose``, pure pursuit gets the trailer pose predicted from its
+capture time (the frame's ``stamp_ns``) to the tick, and ``prediction_lead_ms`` beyond, over the angles
+and commands of the ticks in between (:class:`rigcore.cascade.PosePredictor`, as the simulator does).
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import numpy as np
 from rigcore import msgs
 from rigcore.bus import Publisher
 from rigcore.cascade import (
-    M_AE, M_B2E, M_B3D, M_B3E, M_GX, M_GY, M_LB2, M_LB3, M_LEG, M_S, M_THE, Cascade,
+    M_AE, M_B2E, M_B3D, M_B3E, M_GX, M_GY, M_LB2, M_LB3, M_LEG, M_S, M_THE, Cascade, PosePredictor,
 )
 from rigcore.config import convert
 from rigcore.gains import load_schedule
@@ -64,6 +68,10 @@ class ControllerService:
             controller_params(sc, ctx.cfg.sim.lq_rate_hz),
         )
         self.segs = unique_segments(self.path.xy)
+        # controller.predict_pose: pure pursuit on the pose brought forward from its capture to now
+        self.predict = sc.controller.predict_pose
+        self.lead_s = sc.controller.prediction_lead_ms / 1000.0
+        self.predictor = PosePredictor(self.veh)
         self._pt = np.zeros((1, 2))  # the trailer axle, reused each tick (no allocation in the loop)
         self.b3_lim = math.radians(sc.limits.beta3_max_deg)
         self.b2_lim = math.radians(sc.limits.beta2_max_deg)
@@ -157,12 +165,16 @@ class ControllerService:
                 self._set_mode("RUNNING", "")
             if self.mode == "RUNNING":
                 x3, y3, th3 = self.pose
+                if self.predict:
+                    x3, y3, th3 = self.predictor.predict(x3, y3, th3, self.pose_stamp_ns, t_ns, self.lead_s, b3, b2)
                 self.alpha, v, done = self.cascade.tick(self.run_tick, self.ctx.cfg.sim.pursuit_every, x3, y3, th3, b3, b2)
                 self.run_tick += 1
                 if done:
                     self._set_mode("DONE", "")
                     v = 0.0
         self.v = v
+        if self.predict and self.beta is not None:
+            self.predictor.record(t_ns, self.beta[0], self.beta[1], self.alpha, v)
         m = self.cascade.mem
         drive = self.mode == "RUNNING" and v != 0.0
         reason = "" if drive else (self.guard if self.mode == "STOPPED" else self.mode.lower())
