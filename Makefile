@@ -31,13 +31,14 @@ lab-finding: $(STAMP)
 	$(BIN)/rig sweep eight --config rig_config/paper_lab.toml --seeds 4 --vary controller.lookahead_m=0.4,0.5 --lab
 
 # Through both emulators in real time (two five-lap runs, about 6 min each), then one report of both:
+# (each run's verdict is FAIL: the eight's criteria are the simulation's; the report compares them)
 lab-finding-emulated: $(STAMP)
 	mkdir -p .cache
-	$(BIN)/scenario run eight --mocap qtm --vehicle nxt --config rig_config/paper_lab.toml \
-	    --set controller.lookahead_m=0.4 | tail -n 1 > .cache/lab_finding_runs; true
-	$(BIN)/scenario run eight --mocap qtm --vehicle nxt --config rig_config/paper_lab.toml \
-	    --set controller.lookahead_m=0.5 | tail -n 1 >> .cache/lab_finding_runs; true
-	$(BIN)/scenario report $$(cat .cache/lab_finding_runs) --out runs/lab_finding
+	for lr in 0.4 0.5; do \
+	    $(BIN)/scenario run eight --mocap qtm --vehicle nxt --config rig_config/paper_lab.toml \
+	        --set controller.lookahead_m=$$lr | tee .cache/lab_finding_$$lr.out; \
+	done
+	$(BIN)/scenario report $$(tail -qn 1 .cache/lab_finding_0.4.out .cache/lab_finding_0.5.out) --out runs/lab_finding
 
 clean:
 	rm -rf $(VENV) .cache runs
