@@ -38,7 +38,8 @@ lab-finding-emulated: $(STAMP)
 	    $(BIN)/scenario run eight --mocap qtm --vehicle nxt --config rig_config/paper_lab.toml \
 	        --set controller.lookahead_m=$$lr | tee .cache/lab_finding_$$lr.out; \
 	done
-	$(BIN)/scenario report $$(tail -qn 1 .cache/lab_finding_0.4.out .cache/lab_finding_0.5.out) --out runs/lab_finding
+	$(BIN)/scenario report $$(tail -qn 1 .cache/lab_finding_0.4.out .cache/lab_finding_0.5.out) --out runs/lab_finding \
+	    || test $$? -eq 1
 
 clean:
 	rm -rf $(VENV) .cache runs
