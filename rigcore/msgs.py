@@ -149,6 +149,11 @@ class ControllerState(Msg, frozen=True, kw_only=True):
     overruns: int
     guard: str = ""
     """The guard that put the controller in HOLD or STOPPED, if any."""
+    pursuit_x_m: float | None = None
+    """Trailer pose the cascade was given this tick: the newest mocap pose, brought forward to now with
+    ``controller.predict_pose``; None unless RUNNING [m]."""
+    pursuit_y_m: float | None = None
+    pursuit_theta_rad: float | None = None
 
 
 class RunControl(Msg, frozen=True, kw_only=True):

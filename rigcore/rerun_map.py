@@ -30,6 +30,8 @@ Entities (world frame, metres; angles in the plots in degrees)
 ``scene/controller/look_ahead``       pure pursuit's look-ahead point (14)
 ``scene/controller/look_ahead_ray``   trailer axle -> look-ahead point
 ``scene/controller/progress``         the point at progress ``s_m`` on the reference
+``scene/controller/pursuit_pose``     arrow: the trailer pose the cascade used (late positions lag the
+                                      truth; ``controller.predict_pose`` brings it forward)
 ``plots/steering/{alpha_cmd,alpha_e,alpha_applied}``   [deg]
 ``plots/beta3/{measured,truth,beta3e,beta3d}``         [deg]
 ``plots/beta2/{measured,truth,beta2e}``                [deg]
@@ -98,6 +100,8 @@ EVENTS = "events"
 
 BODY_COLORS = {"trailer": (230, 140, 30), "dolly": (170, 90, 200), "truck": (40, 130, 230)}
 """RGB of each body's footprint and trace."""
+PURSUIT_ARROW_M = 0.15
+"""Length of the arrow at the trailer pose the controller used (``controller/pursuit_pose``) [m]."""
 
 
 @dataclass(frozen=True)
@@ -559,6 +563,12 @@ class RerunMapper:
         if self._path is not None:
             px, py, _ = point_at(self._path.xy, self._path.cum_s, float(msg.s_m))
             self.rec.log(f"{SCENE}/controller/progress", rr.Points2D.from_fields(positions=[[px, py]]))
+        if msg.pursuit_x_m is not None and msg.pursuit_y_m is not None and msg.pursuit_theta_rad is not None:
+            # where the controller believes the trailer is: behind the truth when positions arrive late
+            th = float(msg.pursuit_theta_rad)
+            self.rec.log(f"{SCENE}/controller/pursuit_pose", rr.Arrows2D.from_fields(
+                origins=[[msg.pursuit_x_m, msg.pursuit_y_m]],
+                vectors=[[PURSUIT_ARROW_M * math.cos(th), PURSUIT_ARROW_M * math.sin(th)]]))
 
     # --- scalar batching --------------------------------------------------------------------------
 

@@ -7,6 +7,7 @@ with an emergency stop recorded; wrong backend names are refused with the valid 
 from __future__ import annotations
 
 import contextlib
+import math
 import io
 import json
 import os
@@ -295,3 +296,11 @@ def test_lockstep_with_pose_prediction_equals_rig_sim(tmp_path):
     assert np.max(np.abs(states - direct.rec[:, 1:6])) <= 1e-9
     n = min(len(plain.rec), len(direct.rec))
     assert np.max(np.abs(direct.rec[:n, 1:6] - plain.rec[:n, 1:6])) > 1e-5  # the lead acts
+    # the state says which pose the cascade used: the trailer 40 ms ahead, about 8 mm at 0.2 m/s
+    truth = {m.stamp_ns: (m.x3_m, m.y3_m) for m in (r.message for r in read_messages(run_dir / "run.mcap"))
+             if isinstance(m, msgs.PlantTruth)}
+    ahead = [math.hypot(m.pursuit_x_m - truth[m.stamp_ns][0], m.pursuit_y_m - truth[m.stamp_ns][1])
+             for m in (r.message for r in read_messages(run_dir / "run.mcap"))
+             if isinstance(m, msgs.ControllerState) and m.mode == "RUNNING" and m.stamp_ns in truth
+             and abs(m.v_mps) > 0.19]
+    assert len(ahead) > 100 and 0.006 < float(np.median(ahead)) < 0.010

@@ -48,7 +48,7 @@ SCENE_ENTITIES = {
     "/scene/vehicle/trailer", "/scene/vehicle/dolly", "/scene/vehicle/truck",
     "/scene/trace/trailer", "/scene/trace/dolly", "/scene/trace/truck",
     "/scene/controller/look_ahead", "/scene/controller/look_ahead_ray", "/scene/controller/progress",
-    "/scene/mocap",
+    "/scene/controller/pursuit_pose", "/scene/mocap",
 }
 STATIC_ENTITIES = {"/scene/grid", "/scene/reference/path", "/scene/reference/waypoints", "/scene/start"}
 SERIES_ENTITIES = {f"/{e}" for e in SERIES}
@@ -98,7 +98,8 @@ def synthetic_run(rig_id: str, n_ticks: int, vehicle: VehicleParams, rtt_ms: flo
             stamp_ns=t_ns, seq=i, mode=mode, tick=i, alpha_rad=-0.1 * b3, v_mps=-0.2, beta3_rad=b3, beta2_rad=b2,
             beta3d_rad=0.5 * b3, beta3e_rad=0.4 * b3, alpha_e_rad=-0.05 * b3, beta2e_rad=0.3 * b2,
             theta_e_rad=0.0, look_x_m=x3 - 0.5, look_y_m=0.0, s_m=0.2 * t, path_length_m=6.0,
-            tracking_error_m=abs(y3), leg=0, mocap_age_ms=1.5, loop_lateness_ms=0.2, overruns=0)))
+            tracking_error_m=abs(y3), leg=0, mocap_age_ms=1.5, loop_lateness_ms=0.2, overruns=0,
+            pursuit_x_m=x3 + 0.01, pursuit_y_m=y3, pursuit_theta_rad=th3)))
         if i == n_ticks // 2:
             out.append((k.event("orchestrator"), msgs.RunEvent(
                 stamp_ns=t_ns, seq=0, source="orchestrator", kind="fault", detail="mocap noise on")))
@@ -145,7 +146,7 @@ def assert_throttled(rows: Counter, n_ticks: int) -> None:
         assert rows[f"/scene/vehicle/{body}"] == n_scene
         # a trace segment joins a frame to the one before it
         assert rows[f"/scene/trace/{body}"] == n_scene - 1
-    for e in ("look_ahead", "look_ahead_ray", "progress"):
+    for e in ("look_ahead", "look_ahead_ray", "progress", "pursuit_pose"):
         assert rows[f"/scene/controller/{e}"] == n_scene
     for e in SERIES_ENTITIES:
         assert rows[e] == n_scalar, e

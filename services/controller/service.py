@@ -151,6 +151,7 @@ class ControllerService:
         self.t_ns = t_ns
         age_ms = math.inf if self.pose is None or self.pose_stamp_ns is None else (t_ns - self.pose_stamp_ns) / 1e6
         v = 0.0
+        used = None
         if self.mode in ("RUNNING", "HOLD"):
             b3, b2 = self.beta if self.beta is not None else (math.nan, math.nan)
             if self.beta is not None and (abs(b3) >= self.b3_lim or abs(b2) >= self.b2_lim):
@@ -167,6 +168,7 @@ class ControllerService:
                 x3, y3, th3 = self.pose
                 if self.predict:
                     x3, y3, th3 = self.predictor.predict(x3, y3, th3, self.pose_stamp_ns, t_ns, self.lead_s, b3, b2)
+                used = (float(x3), float(y3), float(th3))
                 self.alpha, v, done = self.cascade.tick(self.run_tick, self.ctx.cfg.sim.pursuit_every, x3, y3, th3, b3, b2)
                 self.run_tick += 1
                 if done:
@@ -196,6 +198,8 @@ class ControllerService:
             tracking_error_m=err if math.isfinite(err) else -1.0, leg=int(m[M_LEG]),
             mocap_age_ms=age_ms if math.isfinite(age_ms) else -1.0, loop_lateness_ms=self.lateness_ms,
             overruns=self.overruns, guard=self.guard,
+            pursuit_x_m=used[0] if used else None, pursuit_y_m=used[1] if used else None,
+            pursuit_theta_rad=used[2] if used else None,
         ))
         self.seq += 1
         return self.seq - 1
