@@ -537,3 +537,24 @@ def test_reading_in_two_halves_equals_one_pass():
                 assert list(x) == list(y), (name, k)
             else:
                 np.testing.assert_array_equal(x, y, err_msg=f"{name} {k}")
+
+
+def test_a_multi_lap_run_is_reported_lap_by_lap(tmp_path):
+    """Two laps of the eight (the bench's synthetic recording, nominal simulation): one row per lap,
+    together exactly the run's error; the HTML carries the table."""
+    from bench.report_bench import synthesise
+
+    mcap = tmp_path / "two_laps.mcap"
+    synthesise(mcap, duration_s=130.0)
+    out = tmp_path / "out"
+    assert report_main([str(mcap), "--out", str(out), "--json"]) in (0, 1)
+    (r,) = load_doc(out)["runs"]
+    laps = r["laps"]
+    assert [lp["lap"] for lp in laps] == [1, 2]
+    assert max(lp["max_cm"] for lp in laps) == pytest.approx(r["trailer"]["max_cm"], rel=1e-12)
+    n = [round((lp["t_end_s"] - lp["t_start_s"]) * 100) + 1 for lp in laps]
+    assert sum(m * k for m, k in zip((lp["mean_cm"] for lp in laps), n)) / sum(n) == pytest.approx(
+        r["trailer"]["mean_cm"], rel=1e-3)
+    assert laps[0]["t_end_s"] < laps[1]["t_start_s"]
+    assert abs(laps[1]["t_start_s"] - r["duration_s"] / 2) < 5.0
+    assert "<h3>Laps</h3>" in (out / "report.html").read_text()

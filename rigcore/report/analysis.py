@@ -422,6 +422,34 @@ def recording_info(run: RunData) -> dict:
     }
 
 
+def laps(run: RunData) -> list[dict] | None:
+    """Trailer tracking error per lap of a scenario driven several laps (``path.laps``), else None.
+
+    A state sample belongs to lap i when the controller's progress at or before it lies in the i-th
+    of ``laps`` equal parts of the path; a growing maximum from lap to lap is an oscillation building up.
+    """
+    sc = run.scenario
+    st = run.state
+    if sc is None or sc.path.laps <= 1 or len(run.states) == 0 or st is None or len(st) == 0:
+        return None
+    ref = sc.ref_path()
+    lap_m = ref.length_m / sc.path.laps
+    k = latest_before(st.t_s, run.t_s)
+    s_m = np.where(k >= 0, st.cols["s_m"][np.maximum(k, 0)], 0.0)
+    lap = np.minimum((s_m / lap_m).astype(np.int64), sc.path.laps - 1)
+    err = trailer_error_m(run.states[:, 0:2], ref.xy)
+    out = []
+    for i in range(sc.path.laps):
+        sel = lap == i
+        if not sel.any():
+            break
+        e = err[sel] * 100.0
+        t = run.t_s[sel]
+        out.append({"lap": i + 1, "mean_cm": float(e.mean()), "max_cm": float(e.max()),
+                    "t_start_s": float(t[0]), "t_end_s": float(t[-1])})
+    return out
+
+
 def analyse(run: RunData, nominal: Nominal | None) -> dict:
     """The report of one run, as in report.json (docs/reports.md)."""
     status, detail = run_status(run)
@@ -435,6 +463,7 @@ def analyse(run: RunData, nominal: Nominal | None) -> dict:
     out["nominal"] = (None if nominal is None else
                       {"status": nominal.status, "duration_s": float(nominal.t_s[-1]) if len(nominal.t_s) else 0.0,
                        "error": nominal.error})
+    out["laps"] = laps(run)
     out["angles"] = angles(run)
     out["health"] = health(run, lat)
     out["events"] = events(run)

@@ -106,6 +106,7 @@ class StateFields(msgspec.Struct, gc=False):
     beta2e_rad: float
     mocap_age_ms: float
     loop_lateness_ms: float
+    s_m: float
     overruns: int
     guard: str = ""
 
@@ -150,7 +151,7 @@ def _optional_floats(items: list, name: str) -> np.ndarray:
 STATE_COLUMNS = ("x3_m", "y3_m", "theta3_rad", "beta3_rad", "beta2_rad")
 """The state p of (1)-(5), in order."""
 _CONTROLLER_FLOATS = ("alpha_rad", "beta3_rad", "beta2_rad", "beta3d_rad", "beta3e_rad", "beta2e_rad",
-                      "mocap_age_ms", "loop_lateness_ms")
+                      "mocap_age_ms", "loop_lateness_ms", "s_m")
 
 
 def _x_truth(items: list) -> dict[str, np.ndarray]:

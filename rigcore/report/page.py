@@ -127,6 +127,10 @@ def run_section(r: dict, figures: list[tuple[bytes, str, str]]) -> str:
         rows.append(("nominal simulation", escape(f"{nom['status']}, {nom['duration_s']:.2f} s"
                                                   + (f" ({nom['error']})" if nom.get("error") else ""))))
     out.append("<h3>Summary</h3>" + _table(rows))
+    if r.get("laps"):
+        out.append("<h3>Laps</h3>" + _table(
+            [(lp["lap"], _num(lp["mean_cm"]), _num(lp["max_cm"]), f"{lp['t_start_s']:.1f} - {lp['t_end_s']:.1f}")
+             for lp in r["laps"]], ("lap", "trailer error mean [cm]", "max [cm]", "time [s]")))
     crit = r.get("criteria") or []
     if crit:
         out.append("<h3>Pass criteria</h3>" + _table(
