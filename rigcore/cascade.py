@@ -245,6 +245,8 @@ class PosePredictor:
     up to ``now_ns`` (each command acts from its tick until the next), then ``lead_s`` further with the
     newest angles and command. The simulator does the same over its fixed-rate ring
     (:func:`predict_from_ring`); with a pose captured at the current tick and no lead both give it back.
+    Time before the oldest record held (the start of a run, or a pose older than ``capacity`` ticks,
+    which the stale-mocap guard refuses long before) is not predicted over.
     """
 
     def __init__(self, veh: np.ndarray, capacity: int = 512):

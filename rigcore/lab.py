@@ -50,7 +50,8 @@ class LabEffects(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
     sensor_noise_deg: float = 0.0
     """Standard deviation of angle-sensor noise, before quantisation [deg]."""
     pose_latency_ms: float = 0.0
-    """Age of the trailer pose when pure pursuit uses it [ms], rounded to inner-loop ticks."""
+    """Age of the trailer pose when pure pursuit uses it [ms], rounded to the nearest inner-loop tick
+    (halves to even: 25 ms is 2 ticks at 100 Hz)."""
     pose_rate_hz: float = 0.0
     """Rate at which fresh poses arrive, 0 = every tick [Hz]."""
     pose_noise_m: float = 0.0

@@ -752,3 +752,44 @@ def test_repeated_stalls_and_their_validation():
     assert starts == [None, 1.0, 1.0, None, None, 3.0, 5.0, None]
     with pytest.raises(ValueError, match="stall_every_s"):
         EmulatorFaults(stall_at_s=1.0, stall_s=0.5, stall_every_s=0.5)
+
+
+def test_the_emulator_sends_frames_in_the_order_they_were_offered():
+    """A frame due now must not overtake held-back frames still waiting to be sent (a stall's burst)."""
+    import asyncio
+
+    from drivers.qtm.emulator import _Connection
+
+    class Transport:
+        def __init__(self):
+            self.sent: list[bytes] = []
+
+        def is_closing(self):
+            return False
+
+        def get_write_buffer_size(self):
+            return 0
+
+        def write(self, data):
+            self.sent.append(data)
+
+    class Frame:
+        def __init__(self, tag: bytes):
+            self.tag = tag
+
+        def packet(self, components):
+            return self.tag
+
+    async def scenario() -> list[bytes]:
+        conn = _Connection(QtmEmulator(_emu_cfg(), StaticFeed(KNOWN)))
+        conn.transport, conn.streaming = Transport(), True
+        now = asyncio.get_running_loop().time()
+        conn.offer(Frame(b"held-1"), 100.0, now + 0.05)
+        conn.offer(Frame(b"held-2"), 100.0, now + 0.05)  # due at the same time: still second
+        conn.offer(Frame(b"fresh"), 100.0, None)  # due now, behind the burst
+        conn.offer(Frame(b"early"), 100.0, now + 0.01)  # due earlier than the burst: behind it too
+        await asyncio.sleep(0.1)
+        conn.offer(Frame(b"later"), 100.0, None)  # nothing pending: written at once
+        return conn.transport.sent
+
+    assert asyncio.run(scenario()) == [b"held-1", b"held-2", b"fresh", b"early", b"later"]

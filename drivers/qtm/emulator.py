@@ -279,6 +279,8 @@ class _Connection(asyncio.Protocol):
         self.buf = bytearray()
         self.version = (1, 1)
         self.streaming = False
+        self._last_send_at = 0.0
+        """Loop time of the latest scheduled write: frames leave in the order they were offered."""
         self.components: tuple[p.Component, ...] = ()
         self.rate_mode = "allframes"
         self.rate_n = 1
@@ -510,14 +512,23 @@ class _Connection(asyncio.Protocol):
         return True
 
     def offer(self, frame: _Frame, capture_hz: float, send_at: float | None) -> None:
-        """Send ``frame`` now, or at loop time ``send_at`` (absolute, so later captures go out later)."""
+        """Send ``frame`` now, or at loop time ``send_at``; never before a frame offered earlier.
+
+        A TCP stream keeps order: a frame captured after a stall waits for the held-back burst, and
+        send times are kept strictly increasing because the event loop does not order timers that
+        fall due at the same time.
+        """
         if not self.streaming or not self.wants(capture_hz):
             return
         data = frame.packet(self.components)
-        if send_at is not None:
-            asyncio.get_running_loop().call_at(send_at, self._write_frame, data)
-        else:
+        loop = asyncio.get_running_loop()
+        now = loop.time()
+        if send_at is None and self._last_send_at < now:
             self._write_frame(data)
+            return
+        at = max(now if send_at is None else send_at, self._last_send_at + 1e-6)
+        self._last_send_at = at
+        loop.call_at(at, self._write_frame, data)
 
     def _write_frame(self, data: bytes) -> None:
         t = self.transport
