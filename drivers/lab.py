@@ -13,7 +13,8 @@ The mapping (what the emulated loop meets -> :class:`rigcore.lab.LabEffects`):
   (pure pursuit's references reach the brick that much after the pose they came from), refreshed at
   the rate the ingest asks for (``[services.mocap.qtm] rate`` of ``capture_hz``), with QTM's noise.
 
-Left out: the Bluetooth delay of the telemetry angles that (15) uses on the host (the compiled
+The simulated mocap's ``[services.mocap.sim]`` noise is not added with ``--lab`` (the lab's positions
+are QTM's). Left out: the Bluetooth delay of the telemetry angles that (15) uses on the host (the compiled
 loop's (15) sees the brick's sensors at once), and the events (drops, occlusion, loss, resets).
 """
 

@@ -73,7 +73,8 @@ def run_combination(spec: SweepSpec, values: dict[str, Any]) -> dict:
     mocap = sim_mocap_config(cfg)
     runs = []
     for seed in spec.seeds:
-        noise = controller_noise(mocap, seed, pr.max_ticks + 1)
+        # with the lab's effects the positions are the emulated QTM's (its noise is in the effects)
+        noise = None if effects is not None else controller_noise(mocap, seed, pr.max_ticks + 1)
         res = run_prepared(pr, noise=noise, effects=effects, seed=seed)
         err = trailer_error_m(res.rec[:, 1:3], pr.path.xy)
         e = error_stats(err)

@@ -290,3 +290,16 @@ def test_pose_prediction_takes_the_lab_latency_out_of_the_loop():
 def test_a_wrong_prediction_lead_is_named():
     with pytest.raises(ConfigError, match=r"controller\.prediction_lead_ms: must be in \[0, 2000\]"):
         load_scenario("eight", {"controller.prediction_lead_ms": -5.0})
+
+
+def test_with_the_lab_the_sim_mocap_noise_is_not_added(capsys):
+    """--lab runs the emulated lab, whose positions are the QTM emulator's: [services.mocap.sim] is not it."""
+    base = ["sim", "park_between_trailers", "--lab", "--json"]
+    assert rig_main(base) == 0
+    plain = json.loads(capsys.readouterr().out)
+    assert rig_main(base + ["--set", "services.mocap.sim.noise_pos_m=0.02"]) == 0
+    noisy_sim_mocap = json.loads(capsys.readouterr().out)
+    assert noisy_sim_mocap["trailer"] == plain["trailer"]
+    assert rig_main(base + ["--set", "services.qtm_emulator.faults.noise_pos_mm=20"]) == 0
+    noisy_qtm = json.loads(capsys.readouterr().out)
+    assert noisy_qtm["trailer"] != plain["trailer"]

@@ -98,8 +98,9 @@ def cmd_sim(args) -> int:
     t0 = time.perf_counter()
     pr = prepare(sc, cfg)
     # the sim mocap's noise, drawn as the rig's mocap service draws it (same seed, same order)
-    noise = controller_noise(sim_mocap_config(cfg), seed, pr.max_ticks + 1)
     effects = _lab_effects(cfg) if args.lab else None
+    # the emulated lab's positions come from the QTM emulator (its noise is in the effects), not the sim mocap
+    noise = None if effects is not None else controller_noise(sim_mocap_config(cfg), seed, pr.max_ticks + 1)
     res = run_prepared(pr, noise=noise, effects=effects, seed=seed)
     states = res.rec[:, 1:6]
     nominal = run_prepared(pr).rec[:, 1:6] if noise is not None or effects is not None else None
