@@ -168,6 +168,8 @@ class LoopStats:
     overruns: int = 0
     last_lateness_ms: float = 0.0
     max_lateness_ms: float = 0.0
+    coalesced: int = 0
+    """Triggers taken into the tick of an earlier one because they were already waiting (a burst)."""
 
 
 class TickDriver:
@@ -176,7 +178,8 @@ class TickDriver:
     ``on_message(key, msg)`` is called for every input; ``ready(k)`` says whether tick ``k``'s inputs
     are in (lockstep only). In realtime, a ``trigger_key`` makes the arrival of that input start the
     tick at once (measurement-to-command latency of one processing step, not up to a period), with
-    the timer as a backstop 1.5 periods after the last trigger; ``on_tick(k, t_ns)`` does the tick's work, publishes its outputs and returns
+    the timer as a backstop 1.5 periods after the last trigger; inputs already waiting when a trigger
+    arrives (a burst) join its tick, which runs once on the newest; ``on_tick(k, t_ns)`` does the tick's work, publishes its outputs and returns
     the ``seq`` of its last data message (announced in TickDone so consumers can wait for it).
     """
 
@@ -245,6 +248,18 @@ class TickDriver:
                 if key == self.trigger_key:
                     triggered_ns = self.inbox.last_recv_ns
                     break
+            if triggered_ns is not None:
+                # a burst (frames held back, then released): what is already waiting joins this tick,
+                # so the tick uses the newest input instead of running once per stale one
+                while True:
+                    item = self.inbox.get(0)
+                    if item is None:
+                        break
+                    key, msg = item
+                    if key != self._tick_key:
+                        self.on_message(key, msg)
+                    if key == self.trigger_key:
+                        self.stats.coalesced += 1
             now = time.monotonic_ns()
             due = triggered_ns if triggered_ns is not None else nxt
             late_ms = (now - due) / 1e6
