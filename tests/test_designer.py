@@ -390,6 +390,44 @@ def test_cli_prints_the_url_serves_and_stops_on_sigterm(scene_file, tmp_path):
     assert bad.returncode == 2 and "unknown scenario 'no_such_scenario'" in bad.stderr
 
 
+def test_with_the_lab_the_designer_simulates_the_lab(scene_file, tmp_path):
+    """``scenario design --lab``: every edit is simulated with the emulated lab's faults (rig sim --lab)."""
+    import contextlib
+    import io
+    import threading
+
+    from drivers.lab import lab_effects
+    from rigcore.config import CONFIG_DIR
+    from rigcore.designer import cli as designer_cli
+
+    opts = designer_cli.options_from_args(designer_cli.build_parser().parse_args([str(scene_file), "--lab"]))
+    assert opts.lab
+    cfg = load_rig_config(CONFIG_DIR / "paper_lab.toml")
+    effects = lab_effects(cfg)
+    plain = DesignerApp(str(scene_file), cfg, work_dir=tmp_path / "a", run_cwd=tmp_path)
+    lab = DesignerApp(str(scene_file), cfg, work_dir=tmp_path / "b", run_cwd=tmp_path, effects=effects)
+    assert plain.first_result["lab_effects"] is None
+    assert lab.first_result["lab_effects"]["pose_latency_ms"] == effects.pose_latency_ms
+    # positions 630 ms late: the trailer swings wider than in the ideal loop
+    assert lab.first_result["summary"]["trailer"]["max_cm"] > 1.5 * plain.first_result["summary"]["trailer"]["max_cm"]
+
+    # the command line says so next to the URL
+    stop = threading.Event()
+    buf = io.StringIO()
+    lab_opts = designer_cli.DesignerOptions(scenario=str(scene_file), open_browser=False, lab=True,
+                                            rig_config=str(CONFIG_DIR / "paper_lab.toml"), work_dir=tmp_path / "c")
+    with contextlib.redirect_stdout(buf):
+        t = threading.Thread(target=designer_cli.run, args=(lab_opts, stop))
+        t.start()
+        for _ in range(600):
+            if "designer:" in buf.getvalue():
+                break
+            t.join(0.05)
+        stop.set()
+        t.join(30)
+    assert "with the lab's faults, positions 627.5 ms late" in buf.getvalue()
+
+
 # ------------------------------------------------------------------------------------------ the page
 
 
@@ -558,3 +596,26 @@ def test_page_run_streams_progress_and_matches_the_prediction(page):
     assert ("PASS" if s["passed"] else "FAIL") in pg.locator("#run-result").inner_text()
     assert Path(run["run_dir"], "summary.json").is_file()
     assert math.isfinite(s["trailer"]["mean_cm"])
+
+
+def test_the_page_says_when_it_simulates_the_lab(scene_file, tmp_path):
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} missing: apt-get install -y --no-install-recommends chromium (.ci/run does)")
+    from playwright.sync_api import sync_playwright
+
+    from drivers.lab import lab_effects
+    from rigcore.config import CONFIG_DIR
+
+    cfg = load_rig_config(CONFIG_DIR / "paper_lab.toml")
+    for effects, shown in ((None, False), (lab_effects(cfg), True)):
+        app = DesignerApp(str(scene_file), cfg, work_dir=tmp_path / "w", run_cwd=tmp_path, effects=effects)
+        with DesignerServer(app, port=0) as srv, sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+            pg = browser.new_page()
+            pg.goto(srv.url)
+            pg.evaluate("designer.ready")
+            note = pg.locator("#lab-note")
+            assert note.is_visible() == shown
+            if shown:
+                assert "positions 627.5 ms late" in note.text_content()
+            browser.close()

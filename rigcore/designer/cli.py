@@ -1,4 +1,4 @@
-"""``scenario design NAME|FILE [--port P] [--no-browser]``: the path designer's command line.
+"""``scenario design NAME|FILE [--port P] [--no-browser] [--lab]``: the path designer's command line.
 
 Parses the arguments into a :class:`DesignerOptions`, loads the rig config and the scenario (a bad
 file fails here, before the server listens), then :func:`run` serves the page until SIGINT or
@@ -36,6 +36,8 @@ class DesignerOptions:
     """Where the designs that Run starts on are written (default ``.cache/designer``)."""
     verbose: bool = False
     """Log every request on stderr."""
+    lab: bool = False
+    """Simulate with the emulated lab's faults of the rig config (as ``rig sim --lab``)."""
     settings: DesignerSettings = field(default_factory=DesignerSettings)
 
 
@@ -48,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--config", help="rig config TOML (default rig_config/default.toml)")
     ap.add_argument("--work-dir", type=Path, help="where Run writes the design it starts (default .cache/designer)")
     ap.add_argument("--verbose", action="store_true", help="log every request on stderr")
+    ap.add_argument("--lab", action="store_true",
+                    help="simulate with the emulated lab's faults of the rig config, as rig sim --lab")
     return ap
 
 
@@ -55,20 +59,26 @@ def options_from_args(args: argparse.Namespace) -> DesignerOptions:
     if not 0 <= args.port <= 65535:
         raise ConfigError(f"--port {args.port}: must be in 0..65535 (0: a free port)")
     return DesignerOptions(scenario=args.target, port=args.port, open_browser=not args.no_browser,
-                           rig_config=args.config, work_dir=args.work_dir, verbose=args.verbose)
+                           rig_config=args.config, work_dir=args.work_dir, verbose=args.verbose, lab=args.lab)
 
 
 def run(opts: DesignerOptions, stop: threading.Event) -> int:
     """Serve the designer until ``stop`` is set; returns the exit code."""
     cfg = load_rig_config(opts.rig_config)
+    effects = None
+    if opts.lab:
+        from drivers.lab import lab_effects
+
+        effects = lab_effects(cfg)
     app = DesignerApp(opts.scenario, cfg, rig_config=opts.rig_config, settings=opts.settings,
-                      work_dir=opts.work_dir, verbose=opts.verbose)
+                      work_dir=opts.work_dir, verbose=opts.verbose, effects=effects)
     try:
         server = DesignerServer(app, opts.port)
     except OSError as exc:
         raise ConfigError(f"--port {opts.port}: cannot listen on 127.0.0.1: {exc.strerror}") from None
     with server:
-        print(f"designer: {server.url}  ({app.scenario_path})", flush=True)
+        lab = f"; with the lab's faults, positions {effects.pose_latency_ms:g} ms late" if effects else ""
+        print(f"designer: {server.url}  ({app.scenario_path}{lab})", flush=True)
         if opts.open_browser:
             webbrowser.open(server.url)
         stop.wait()

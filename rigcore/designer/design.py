@@ -24,6 +24,7 @@ import numpy as np
 from ..config import ConfigError, RigConfig, convert
 from ..footprint import BODIES, footprints, obstacle_rect, rects_overlap
 from ..gains import GainSchedule, load_schedule
+from ..lab import LabEffects
 from ..metrics import body_paths, summarise, trailer_error_m
 from ..runner import prepare, run_prepared
 from ..scenario import Scenario, validate_scenario
@@ -194,10 +195,12 @@ class DesignSimulator:
     """
 
     def __init__(self, cfg: RigConfig, settings: DesignerSettings, area: Extent,
-                 schedule: GainSchedule | None = None):
+                 schedule: GainSchedule | None = None, effects: LabEffects | None = None):
         self.cfg = cfg
         self.settings = settings
         self.area = area
+        self.effects = effects
+        """The lab's faults in each run (``scenario design --lab``), None: the ideal loop."""
         self.schedule = schedule or load_schedule(cfg.vehicle, cfg.lq)
 
     def check(self, sc: Scenario) -> None:
@@ -238,7 +241,7 @@ class DesignSimulator:
         st = self.settings
         veh = self.cfg.vehicle
         t0 = time.perf_counter()
-        res = run_prepared(prepare(sc, self.cfg, self.schedule))
+        res = run_prepared(prepare(sc, self.cfg, self.schedule), effects=self.effects, seed=sc.seed)
         t_sim = time.perf_counter()
         # the loop records tick 0 before anything can end it, so there is always a first and a last row
         rec = res.rec
@@ -313,6 +316,7 @@ class DesignSimulator:
             "max_error": {"x_m": float(paths["trailer"][i_err, 0]), "y_m": float(paths["trailer"][i_err, 1]),
                           "error_cm": float(err[i_err] * 100.0), "t_s": float(t_s[i_err])},
             "samples": n,
+            "lab_effects": None if self.effects is None else msgspec.structs.asdict(self.effects),
             "timing_ms": {"simulate": (t_sim - t0) * 1e3, "metrics": (t_metrics - t_sim) * 1e3,
                           "total": (t_end - t0) * 1e3},
         }

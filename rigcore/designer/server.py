@@ -37,6 +37,7 @@ from typing import Any
 import msgspec
 
 from ..config import REPO_ROOT, RigConfig
+from ..lab import LabEffects
 from ..scenario import Scenario, load_scenario, resolve
 from ..service import CLOCK_MODES
 from .design import DesignError, DesignerSettings, DesignSimulator, scenario_json, scene_extent
@@ -60,13 +61,14 @@ class DesignerApp:
 
     def __init__(self, scenario: str, cfg: RigConfig, *, rig_config: str | None = None,
                  settings: DesignerSettings | None = None, work_dir: Path | None = None,
-                 run_cwd: Path | None = None, keepalive_s: float = 15.0, verbose: bool = False):
+                 run_cwd: Path | None = None, keepalive_s: float = 15.0, verbose: bool = False,
+                 effects: LabEffects | None = None):
         self.settings = settings or DesignerSettings()
         self.scenario_path = resolve(scenario).resolve()
         self.scenario: Scenario = load_scenario(str(self.scenario_path))
         self.extent = scene_extent(self.scenario, self.settings.content_margin_m)
         self.area = self.extent.grown(self.settings.far_margin_frac * self.extent.larger_side_m)
-        self.simulator = DesignSimulator(cfg, self.settings, self.area)
+        self.simulator = DesignSimulator(cfg, self.settings, self.area, effects=effects)
         self.work_dir = (work_dir or REPO_ROOT / ".cache" / "designer").resolve()
         self.runs = RunManager(self.work_dir, (run_cwd or Path.cwd()).resolve(), rig_config)
         self.keepalive_s = keepalive_s

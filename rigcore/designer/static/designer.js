@@ -975,6 +975,12 @@
     $("#save-file").value = info.save_file;
     $("#run-clock").innerHTML = info.clocks.map((c) => `<option>${c}</option>`).join("");
     document.title = `Path designer: ${info.scenario.name}`;
+    const lab = info.result && info.result.lab_effects;
+    if (lab) {
+      $("#lab-note").textContent = `simulated with the lab's faults: positions ${lab.pose_latency_ms} ms late, ` +
+        `steering backlash ${lab.steer_backlash_deg} deg, ${lab.steer_rate_dps} deg/s`;
+      $("#lab-note").hidden = false;
+    }
     bindPanel();
     if (info.background && info.background.found) {
       const img = new Image();
