@@ -598,24 +598,20 @@ def test_page_run_streams_progress_and_matches_the_prediction(page):
     assert math.isfinite(s["trailer"]["mean_cm"])
 
 
-def test_the_page_says_when_it_simulates_the_lab(scene_file, tmp_path):
-    if not CHROMIUM.exists():
-        pytest.skip(f"{CHROMIUM} missing: apt-get install -y --no-install-recommends chromium (.ci/run does)")
-    from playwright.sync_api import sync_playwright
-
+def test_the_page_says_when_it_simulates_the_lab(page, server, scene_file, tmp_path):
     from drivers.lab import lab_effects
     from rigcore.config import CONFIG_DIR
 
+    assert not page.locator("#lab-note").is_visible()
     cfg = load_rig_config(CONFIG_DIR / "paper_lab.toml")
-    for effects, shown in ((None, False), (lab_effects(cfg), True)):
-        app = DesignerApp(str(scene_file), cfg, work_dir=tmp_path / "w", run_cwd=tmp_path, effects=effects)
-        with DesignerServer(app, port=0) as srv, sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
-            pg = browser.new_page()
-            pg.goto(srv.url)
-            pg.evaluate("designer.ready")
-            note = pg.locator("#lab-note")
-            assert note.is_visible() == shown
-            if shown:
-                assert "positions 627.5 ms late" in note.text_content()
-            browser.close()
+    app = DesignerApp(str(scene_file), cfg, work_dir=tmp_path / "w", run_cwd=tmp_path, effects=lab_effects(cfg))
+    try:
+        with DesignerServer(app, port=0) as srv:
+            page.goto(srv.url)
+            page.evaluate("designer.ready")
+            note = page.locator("#lab-note")
+            assert note.is_visible() and "positions 627.5 ms late" in note.text_content()
+    finally:
+        # the page fixture is shared: leave it on its own server
+        page.goto(server.url)
+        page.evaluate("designer.ready")
