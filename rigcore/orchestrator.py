@@ -394,9 +394,15 @@ def run(opts: RunOptions) -> tuple[int, Path | None]:
         router.close()
         restore()
 
-    summary = summarise_run(run_dir, sc, cfg, status, detail, opts, seed, clock)
+    try:
+        summary = summarise_run(run_dir, sc, cfg, status, detail, opts, seed, clock)
+    except Exception as exc:  # the recording is complete: say what failed instead of leaving no summary
+        summary = {"scenario": sc.name, "status": status, "detail": detail, "passed": False, "criteria": [],
+                   "error": f"summary failed: {exc!r}; `scenario report {run_dir}` reads the recording",
+                   "run_dir": str(run_dir)}
+        print(f"{sc.name}: {summary['error']}", file=sys.stderr)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    if status in ("aborted", "error"):
+    if status in ("aborted", "error") or "error" in summary:
         code = EXIT_ERROR
     else:
         code = EXIT_PASS if summary["passed"] else EXIT_FAIL

@@ -304,3 +304,18 @@ def test_lockstep_with_pose_prediction_equals_rig_sim(tmp_path):
              if isinstance(m, msgs.ControllerState) and m.mode == "RUNNING" and m.stamp_ns in truth
              and abs(m.v_mps) > 0.19]
     assert len(ahead) > 100 and 0.006 < float(np.median(ahead)) < 0.010
+
+
+def test_a_summary_that_fails_still_leaves_a_summary_and_the_recording(tmp_path, monkeypatch):
+    import rigcore.metrics
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("metrics broke")
+
+    monkeypatch.setattr(rigcore.metrics, "summarise", broken)
+    code, run_dir = run(RunOptions(scenario=SHORT, runs_root=tmp_path, progress=False,
+                                   services=("logger", "vehicle", "mocap", "controller")))
+    assert code == 2
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert s["status"] == "goal" and s["passed"] is False and "metrics broke" in s["error"]
+    assert is_finished(run_dir / "run.mcap")

@@ -58,6 +58,8 @@ def cmd_run(args) -> int:
             print(f"  [{'pass' if c['passed'] else 'FAIL'}] {c['name']}: {_fmt(c['value'])} (limit {_fmt(c['limit'])})")
         if s.get("detail"):
             print(f"  {s['detail']}")
+        if s.get("error"):
+            print(f"  {s['error']}")
         print(run_dir)
     return code
 
