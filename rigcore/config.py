@@ -194,8 +194,17 @@ def validate_vehicle(v: VehicleParams, source: str) -> None:
         _require(math.isfinite(val) and val >= 0.0, source, f"vehicle.{name}", f"must be >= 0, got {val}")
 
 
+SERVICE_SECTIONS = ("controller", "vehicle", "mocap", "logger", "viz", "nxt_emulator", "qtm_emulator")
+"""The ``[services.NAME]`` sections something reads; each owner checks its keys when it starts."""
+
+
 def validate_rig_config(cfg: RigConfig, source: str) -> None:
     _require(cfg.version in SUPPORTED_CONFIG_VERSIONS, source, "version", f"unsupported {cfg.version}; known: 1")
+    for name, section in cfg.services.items():
+        # a misspelt section would otherwise be ignored without a word
+        _require(name in SERVICE_SECTIONS, source, f"services.{name}",
+                 f"unknown section; known: {', '.join(SERVICE_SECTIONS)}")
+        _require(isinstance(section, dict), source, f"services.{name}", "must be a table")
     validate_vehicle(cfg.vehicle, source)
     q = cfg.lq.Q
     _require(len(q) == 2 and all(len(r) == 2 for r in q), source, "lq.Q", "must be a 2x2 matrix [[q33, q32], [q23, q22]]")

@@ -169,6 +169,25 @@ def test_unknown_key_is_named():
     assert "lqr" in msg
 
 
+def test_a_misspelt_service_section_is_named():
+    msg = _config_error(load_rig_config, None, {"services.qtm_emulater.faults.latency_ms": 5.0})
+    assert "services.qtm_emulater: unknown section" in msg and "qtm_emulator" in msg
+    msg = _config_error(load_rig_config, None, {"services.controller": 3})
+    assert "services.controller: must be a table" in msg
+
+
+def test_scenario_validate_checks_the_emulated_lab_sections(tmp_path, capsys):
+    from rigcore.cli.scenario import main as scenario_main
+    from rigcore.config import CONFIG_DIR
+
+    bad = tmp_path / "lab.toml"
+    bad.write_text((CONFIG_DIR / "paper_lab.toml").read_text().replace("latency_ms = 600.0", "latency = 600.0"))
+    assert scenario_main(["validate", "eight", "--config", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "services.qtm_emulator.faults" in err and "latency" in err
+    assert scenario_main(["validate", "eight", "--config", str(CONFIG_DIR / "paper_lab.toml")]) == 0
+
+
 def test_missing_or_broken_config_file(tmp_path):
     assert "cannot read" in _config_error(load_rig_config, tmp_path / "nope.toml")
     bad = tmp_path / "bad.toml"

@@ -23,7 +23,15 @@ def cmd_list(args) -> int:
 def cmd_validate(args) -> int:
     names = [args.target] if args.target else list_scenarios()
     bad = 0
-    load_rig_config(args.config)
+    cfg = load_rig_config(args.config)
+    if args.config:
+        # the emulated lab's sections (also what --lab and the emulators read)
+        from drivers.lab import lab_effects
+
+        try:
+            lab_effects(cfg)
+        except ConfigError as exc:
+            raise ConfigError(f"{args.config}: {exc}") from None
     for name in names:
         try:
             load_scenario(name)
