@@ -28,7 +28,7 @@ bench: $(STAMP)
 # In the compiled loop (seconds), without and with the lab's faults:
 lab-finding: $(STAMP)
 	$(BIN)/rig sweep eight --config rig_config/paper_lab.toml --seeds 4 --vary controller.lookahead_m=0.4,0.5
-	$(BIN)/rig sweep eight --config rig_config/paper_lab.toml --seeds 4 --vary controller.lookahead_m=0.4,0.5 --lab
+	$(BIN)/rig sweep eight --config rig_config/paper_lab.toml --seeds 4 --vary controller.lookahead_m=0.4,0.5 --lab-faults
 
 # Through both emulators in real time (two five-lap runs, about 6 min each), then one report of both:
 # (each run's verdict is FAIL: the eight's criteria are the simulation's; the report compares them)

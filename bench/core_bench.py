@@ -75,13 +75,13 @@ def run() -> dict:
 
     def sweep_lab_finding():
         with contextlib.redirect_stdout(io.StringIO()):
-            rc = rig_main(["sweep", "eight", "--config", str(REPO / "rig_config" / "paper_lab.toml"), "--lab",
+            rc = rig_main(["sweep", "eight", "--config", str(REPO / "rig_config" / "paper_lab.toml"), "--lab-faults",
                            "--seeds", "4", "--vary", "controller.lookahead_m=0.4,0.5", "--json"])
         if rc != 0:
             raise RuntimeError(f"rig sweep exited {rc}")
 
     out["rig_sweep_lab_finding"] = _measure(
-        sweep_lab_finding, 5, None, "rig sweep eight --lab, 2 look-aheads x 4 seeds (make lab-finding's second sweep)")
+        sweep_lab_finding, 5, None, "rig sweep eight --lab-faults, 2 look-aheads x 4 seeds (make lab-finding's second sweep)")
     out["roa_grid_31"] = _measure(
         lambda: region_of_attraction(cfg, RoaSpec(grid=31)), 5, 2.0, "region_of_attraction, 31 x 31 initial (beta3, beta2)")
     out["park_between_trailers_run_prepared"] = _measure(

@@ -1,8 +1,8 @@
 """The emulated lab as compiled-simulator effects: one rig config drives both.
 
 ``scenario run NAME --mocap qtm --vehicle nxt`` puts the faults of ``[services.nxt_emulator]`` and
-``[services.qtm_emulator]`` around the rig in real time; ``rig sim NAME --lab`` and ``rig sweep
-... --lab`` apply the same settings inside the compiled loop (:mod:`rigcore.lab`), so a study of
+``[services.qtm_emulator]`` around the rig in real time; ``rig sim NAME --lab-faults`` and ``rig sweep
+... --lab-faults`` apply the same settings inside the compiled loop (:mod:`rigcore.lab`), so a study of
 hundreds of runs takes seconds and its conclusion can be checked by a few emulated runs.
 
 The mapping (what the emulated loop meets -> :class:`rigcore.lab.LabEffects`):
@@ -13,7 +13,7 @@ The mapping (what the emulated loop meets -> :class:`rigcore.lab.LabEffects`):
   (pure pursuit's references reach the brick that much after the pose they came from), refreshed at
   the rate the ingest asks for (``[services.mocap.qtm] rate`` of ``capture_hz``), with QTM's noise.
 
-The simulated mocap's ``[services.mocap.sim]`` noise is not added with ``--lab`` (the lab's positions
+The simulated mocap's ``[services.mocap.sim]`` noise is not added with ``--lab-faults`` (the lab's positions
 are QTM's). Left out: the Bluetooth delay of the telemetry angles that (15) uses on the host (the compiled
 loop's (15) sees the brick's sensors at once), and the events (drops, occlusion, loss, resets).
 """

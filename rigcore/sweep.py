@@ -1,10 +1,10 @@
 """Parameter studies on the compiled simulator: every combination of some ``--set`` keys, several seeds.
 
 ``rig sweep eight --vary controller.lookahead_m=0.4,0.5 --vary services.qtm_emulator.faults.latency_ms=0,300,600
---seeds 4 --lab`` runs 2 x 3 x 4 closed loops and tabulates, per combination, how many reached the
+--seeds 4 --lab-faults`` runs 2 x 3 x 4 closed loops and tabulates, per combination, how many reached the
 goal or jackknifed and the trailer's tracking error (docs/control.md's definition: distance to the
 whole reference polyline at 100 Hz), also per lap, where a growing lap maximum shows an oscillation
-that builds up. Keys may be scenario keys or rig config keys; with ``--lab`` the effects of the
+that builds up. Keys may be scenario keys or rig config keys; with ``--lab-faults`` the effects of the
 emulated lab are derived from each combination's rig config (``drivers/lab.py``), so the emulators'
 fault keys vary the compiled loop too.
 """

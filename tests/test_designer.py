@@ -391,7 +391,7 @@ def test_cli_prints_the_url_serves_and_stops_on_sigterm(scene_file, tmp_path):
 
 
 def test_with_the_lab_the_designer_simulates_the_lab(scene_file, tmp_path):
-    """``scenario design --lab``: every edit is simulated with the emulated lab's faults (rig sim --lab)."""
+    """``scenario design --lab-faults``: every edit is simulated with the emulated lab's faults (rig sim --lab-faults)."""
     import contextlib
     import io
     import threading
@@ -400,7 +400,7 @@ def test_with_the_lab_the_designer_simulates_the_lab(scene_file, tmp_path):
     from rigcore.config import CONFIG_DIR
     from rigcore.designer import cli as designer_cli
 
-    opts = designer_cli.options_from_args(designer_cli.build_parser().parse_args([str(scene_file), "--lab"]))
+    opts = designer_cli.options_from_args(designer_cli.build_parser().parse_args([str(scene_file), "--lab-faults"]))
     assert opts.lab
     cfg = load_rig_config(CONFIG_DIR / "paper_lab.toml")
     effects = lab_effects(cfg)

@@ -202,7 +202,7 @@ def test_rig_sweep_cli_tabulates_and_names_bad_input(capsys):
 
 
 def test_rig_sim_lab_reports_its_effects(capsys):
-    assert rig_main(["sim", "park_between_trailers", "--config", str(PAPER_LAB), "--lab", "--json"]) == 0
+    assert rig_main(["sim", "park_between_trailers", "--config", str(PAPER_LAB), "--lab-faults", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["lab_effects"]["pose_latency_ms"] > 600.0
     assert out["status"] == "goal"
@@ -293,8 +293,8 @@ def test_a_wrong_prediction_lead_is_named():
 
 
 def test_with_the_lab_the_sim_mocap_noise_is_not_added(capsys):
-    """--lab runs the emulated lab, whose positions are the QTM emulator's: [services.mocap.sim] is not it."""
-    base = ["sim", "park_between_trailers", "--lab", "--json"]
+    """--lab-faults runs the emulated lab, whose positions are the QTM emulator's: [services.mocap.sim] is not it."""
+    base = ["sim", "park_between_trailers", "--lab-faults", "--json"]
     assert rig_main(base) == 0
     plain = json.loads(capsys.readouterr().out)
     assert rig_main(base + ["--set", "services.mocap.sim.noise_pos_m=0.02"]) == 0

@@ -98,7 +98,7 @@ def cmd_sim(args) -> int:
     t0 = time.perf_counter()
     pr = prepare(sc, cfg)
     # the sim mocap's noise, drawn as the rig's mocap service draws it (same seed, same order)
-    effects = _lab_effects(cfg) if args.lab else None
+    effects = _lab_effects(cfg) if args.lab_faults else None
     # the emulated lab's positions come from the QTM emulator (its noise is in the effects), not the sim mocap
     noise = None if effects is not None else controller_noise(sim_mocap_config(cfg), seed, pr.max_ticks + 1)
     res = run_prepared(pr, noise=noise, effects=effects, seed=seed)
@@ -132,7 +132,7 @@ def cmd_sweep(args) -> int:
     spec = SweepSpec(
         scenario=args.scenario, axes=[parse_axis(a) for a in args.vary], config=args.config,
         seeds=list(range(args.seed0, args.seed0 + args.seeds)), base=parse_set(args.set),
-        effects_of=_lab_effects if args.lab else None,
+        effects_of=_lab_effects if args.lab_faults else None,
     )
 
     def progress(i: int, n: int) -> None:
@@ -146,7 +146,7 @@ def cmd_sweep(args) -> int:
     else:
         if sys.stderr.isatty():
             sys.stderr.write("\n")
-        print(f"sweep {args.scenario}{' with the lab effects' if args.lab else ''}: "
+        print(f"sweep {args.scenario}{' with the lab faults' if args.lab_faults else ''}: "
               f"{len(out['rows'])} combinations x {len(spec.seeds)} seeds in {out['wall_s']:.1f} s")
         print(format_table(out))
     return 0
@@ -187,7 +187,7 @@ def cmd_roa(args) -> int:
 
     cfg, _ = _load(args, False)
     spec = RoaSpec(grid=args.grid, max_deg=args.max_deg)
-    res = region_of_attraction(cfg, spec, _lab_effects(cfg) if args.lab else None)
+    res = region_of_attraction(cfg, spec, _lab_effects(cfg) if args.lab_faults else None)
     if args.png:
         from ..roa import plot_roa
 
@@ -233,7 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scenario", help="name in scenarios/ or a TOML path")
     s.add_argument("--out", help="write the trajectory (.csv or .npz)")
     s.add_argument("--seed", type=int, help="seed of the mocap noise draws (default: the scenario's)")
-    s.add_argument("--lab", action="store_true",
+    s.add_argument("--lab-faults", action="store_true",
                    help="add the emulated lab's faults (services.nxt_emulator, services.qtm_emulator) to the loop")
     s.set_defaults(fn=cmd_sim)
     w = sub.add_parser("sweep", help="closed-loop runs over every combination of some keys, several seeds")
@@ -243,14 +243,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a config or scenario key and its values (repeat for a grid)")
     w.add_argument("--seeds", type=int, default=1, help="seeds per combination")
     w.add_argument("--seed0", type=int, default=0, help="first seed")
-    w.add_argument("--lab", action="store_true", help="with the emulated lab's faults, as rig sim --lab")
+    w.add_argument("--lab-faults", action="store_true", help="with the emulated lab's faults, as rig sim --lab-faults")
     w.set_defaults(fn=cmd_sweep)
     r = sub.add_parser("roa", help="region of attraction over initial (beta3, beta2), as Fig. 6")
     _common(r)
     r.add_argument("--grid", type=int, default=31, help="grid points per axis")
     r.add_argument("--max-deg", type=float, default=90.0, help="grid spans +-this for beta3 and beta2 [deg]")
     r.add_argument("--png", help="write the map as a PNG")
-    r.add_argument("--lab", action="store_true", help="with the emulated lab's faults, as rig sim --lab")
+    r.add_argument("--lab-faults", action="store_true", help="with the emulated lab's faults, as rig sim --lab-faults")
     r.set_defaults(fn=cmd_roa)
     add_passthrough(sub, (("qtm-emulator", "Qualisys RT protocol emulator on 127.0.0.1"),
                        ("nxt-emulator", "LEGO NXT brick emulator on a pty or TCP port")), cmd_passthrough)

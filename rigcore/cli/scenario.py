@@ -25,7 +25,7 @@ def cmd_validate(args) -> int:
     bad = 0
     cfg = load_rig_config(args.config)
     if args.config:
-        # the emulated lab's sections (also what --lab and the emulators read)
+        # the emulated lab's sections (also what --lab-faults and the emulators read)
         from drivers.lab import lab_effects
 
         try:

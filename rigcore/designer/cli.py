@@ -1,4 +1,4 @@
-"""``scenario design NAME|FILE [--port P] [--no-browser] [--lab]``: the path designer's command line.
+"""``scenario design NAME|FILE [--port P] [--no-browser] [--lab-faults]``: the path designer's command line.
 
 Parses the arguments into a :class:`DesignerOptions`, loads the rig config and the scenario (a bad
 file fails here, before the server listens), then :func:`run` serves the page until SIGINT or
@@ -37,7 +37,7 @@ class DesignerOptions:
     verbose: bool = False
     """Log every request on stderr."""
     lab: bool = False
-    """Simulate with the emulated lab's faults of the rig config (as ``rig sim --lab``)."""
+    """Simulate with the emulated lab's faults of the rig config (as ``rig sim --lab-faults``)."""
     settings: DesignerSettings = field(default_factory=DesignerSettings)
 
 
@@ -50,8 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--config", help="rig config TOML (default rig_config/default.toml)")
     ap.add_argument("--work-dir", type=Path, help="where Run writes the design it starts (default .cache/designer)")
     ap.add_argument("--verbose", action="store_true", help="log every request on stderr")
-    ap.add_argument("--lab", action="store_true",
-                    help="simulate with the emulated lab's faults of the rig config, as rig sim --lab")
+    ap.add_argument("--lab-faults", action="store_true",
+                    help="simulate with the emulated lab's faults of the rig config, as rig sim --lab-faults")
     return ap
 
 
@@ -59,7 +59,7 @@ def options_from_args(args: argparse.Namespace) -> DesignerOptions:
     if not 0 <= args.port <= 65535:
         raise ConfigError(f"--port {args.port}: must be in 0..65535 (0: a free port)")
     return DesignerOptions(scenario=args.target, port=args.port, open_browser=not args.no_browser,
-                           rig_config=args.config, work_dir=args.work_dir, verbose=args.verbose, lab=args.lab)
+                           rig_config=args.config, work_dir=args.work_dir, verbose=args.verbose, lab=args.lab_faults)
 
 
 def run(opts: DesignerOptions, stop: threading.Event) -> int:

@@ -200,7 +200,7 @@ class DesignSimulator:
         self.settings = settings
         self.area = area
         self.effects = effects
-        """The lab's faults in each run (``scenario design --lab``), None: the ideal loop."""
+        """The lab's faults in each run (``scenario design --lab-faults``), None: the ideal loop."""
         self.schedule = schedule or load_schedule(cfg.vehicle, cfg.lq)
 
     def check(self, sc: Scenario) -> None:
