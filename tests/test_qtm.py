@@ -793,3 +793,13 @@ def test_the_emulator_sends_frames_in_the_order_they_were_offered():
         return conn.transport.sent
 
     assert asyncio.run(scenario()) == [b"held-1", b"held-2", b"fresh", b"early", b"later"]
+
+
+def test_source_clock_stamps_never_go_backwards_within_a_measurement():
+    clock = SourceClock(window_s=30.0)
+    # a slow first frame, then one 45 ms faster: the estimate drops by more than a frame period
+    stamps = [clock.stamp(10_000 * i, 10_000_000 * i + lat) for i, lat in enumerate(
+        [60_000_000, 15_000_000, 15_000_000, 15_000_000, 15_000_000, 15_000_000, 15_000_000])]
+    assert all(b >= a for a, b in zip(stamps, stamps[1:]))
+    assert stamps[1] == stamps[0]  # held until capture time catches up
+    assert stamps[-1] == 60_000_000 + 15_000_000  # then exact again: capture + the smallest latency

@@ -14,7 +14,9 @@ Its age at the controller is its latency *beyond the smallest one in the window*
 is thus invisible (as it must be without a shared clock); a stall, a burst of held-back frames or a
 latency that grows within the window is seen. The window (by receive time) lets the estimate follow
 the drift between the clocks (tens of ppm: about a millisecond per half minute). A timestamp that
-goes backwards (a new measurement, a restart) starts the estimate afresh.
+goes backwards (a new measurement, a restart) starts the estimate afresh. Within a measurement the
+stamps never go backwards: when the estimate drops (a faster frame than any before), the next stamps
+are held at the last one until capture time catches up, so frames keep their order by stamp.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ class SourceClock:
         self._mins: collections.deque[tuple[int, int]] = collections.deque()
         """(recv_ns, offset_ns), offsets increasing: the front is the window's minimum."""
         self._last_source_ns: int | None = None
+        self._last_stamp_ns: int | None = None
         self.resets = 0
         """Times the estimate started afresh (not counting the first frame)."""
 
@@ -43,6 +46,7 @@ class SourceClock:
             self.resets += 1
         self._mins.clear()
         self._last_source_ns = None
+        self._last_stamp_ns = None
 
     @property
     def offset_ns(self) -> int | None:
@@ -62,4 +66,8 @@ class SourceClock:
         mins.append((recv_ns, offset))
         while mins[0][0] < recv_ns - self.window_ns:
             mins.popleft()
-        return source_ns + mins[0][1] - self.floor_ns
+        stamp = source_ns + mins[0][1] - self.floor_ns
+        if self._last_stamp_ns is not None and stamp < self._last_stamp_ns:
+            stamp = self._last_stamp_ns
+        self._last_stamp_ns = stamp
+        return stamp
