@@ -241,12 +241,8 @@ class Cascade:
 class PosePredictor:
     """What the controller measured and commanded at each tick, and trailer poses predicted over it.
 
-    For a pose captured at ``stamp_ns``, the commands since then are integrated with :func:`predict_pose`
-    up to ``now_ns`` (each command acts from its tick until the next), then ``lead_s`` further with the
-    newest angles and command. The simulator does the same over its fixed-rate ring
-    (:func:`predict_from_ring`); with a pose captured at the current tick and no lead both give it back.
-    Time before the oldest record held (the start of a run, or a pose older than ``capacity`` ticks,
-    which the stale-mocap guard refuses long before) is not predicted over.
+    A ring of records for :func:`predict_pose`, filled by :meth:`record` once per tick; the simulator
+    keeps the same ring inside its compiled loop. Prediction allocates nothing (100 Hz).
     """
 
     def __init__(self, veh: np.ndarray, capacity: int = 512):
@@ -257,26 +253,12 @@ class PosePredictor:
         self.head = 0
 
     def record(self, t_ns: int, b3: float, b2: float, alpha: float, v: float) -> None:
-        i = self.head
-        self.t_ns[i] = t_ns
-        r = self.rows[i]
-        r[H_B3], r[H_B2], r[H_ALPHA], r[H_V] = b3, b2, alpha, v
-        self.head = (i + 1) % self.t_ns.shape[0]
-        self.n = min(self.n + 1, self.t_ns.shape[0])
+        self.head, self.n = record_tick(self.t_ns, self.rows, self.head, self.n, t_ns, b3, b2, alpha, v)
 
     def predict(self, x3: float, y3: float, th3: float, stamp_ns: int, now_ns: int, lead_s: float,
                 b3: float, b2: float) -> tuple[float, float, float]:
-        cap = self.t_ns.shape[0]
-        order = (np.arange(self.n) + self.head - self.n) % cap  # oldest first
-        t = self.t_ns[order]
-        ends = np.minimum(np.append(t[1:], now_ns), now_ns)
-        dt = (ends - np.maximum(t, stamp_ns)) / 1e9
-        keep = dt > 0
-        seg = np.column_stack([dt[keep], self.rows[order][keep]])
-        if lead_s > 0.0 and self.n:
-            last = self.rows[order[-1]]
-            seg = np.vstack([seg, [[lead_s, b3, b2, last[H_ALPHA], last[H_V]]]])
-        return predict_pose(x3, y3, th3, np.ascontiguousarray(seg), self.veh)
+        return predict_pose(x3, y3, th3, self.t_ns, self.rows, self.head, self.n, stamp_ns, now_ns, lead_s,
+                            b3, b2, self.veh)
 
 
 @njit(cache=True)
@@ -310,27 +292,35 @@ def advance_pose(x3, y3, th3, dt, b3, b2, alpha, v, veh):
 
 
 @njit(cache=True)
-def predict_pose(x3, y3, th3, seg, veh):
-    """Predict a trailer pose forward over the segments ``seg`` (n, 1 + H_SIZE), oldest first: each row
-    ``[dt_s, beta3, beta2, alpha, v]`` is what was measured and commanded over ``dt_s``.
-
-    Pure pursuit on late positions steers for where the trailer was; this brings the pose to now (and
-    ``prediction_lead_ms`` beyond) with the kinematics (1)-(3) and the joint angles, which arrive
-    fresher than positions (sensors on the vehicle). Used by the controller service and, through
-    :func:`predict_from_ring`, by the simulator.
-    """
-    for i in range(seg.shape[0]):
-        x3, y3, th3 = advance_pose(x3, y3, th3, seg[i, 0], seg[i, 1 + H_B3], seg[i, 1 + H_B2],
-                                   seg[i, 1 + H_ALPHA], seg[i, 1 + H_V], veh)
-    return x3, y3, th3
+def record_tick(t_ns, rows, head, n, t, b3, b2, alpha, v):
+    """Append one tick's record (its time [ns], the angles measured, the command sent) to the ring
+    ``t_ns`` (R,), ``rows`` (R, H_SIZE); returns the new ``(head, n)``."""
+    r = rows[head]
+    t_ns[head] = t
+    r[H_B3], r[H_B2], r[H_ALPHA], r[H_V] = b3, b2, alpha, v
+    return (head + 1) % t_ns.shape[0], min(n + 1, t_ns.shape[0])
 
 
 @njit(cache=True)
-def predict_from_ring(x3, y3, th3, ring, first, last, dt, veh):
-    """:func:`predict_pose` over the ticks ``first .. last - 1`` of a ring buffer ``ring`` (R, H_SIZE)
-    indexed by tick modulo R, each ``dt`` [s] long (the simulator's fixed-rate history)."""
-    n = ring.shape[0]
-    for j in range(first, last):
-        r = ring[j % n]
-        x3, y3, th3 = advance_pose(x3, y3, th3, dt, r[H_B3], r[H_B2], r[H_ALPHA], r[H_V], veh)
+def predict_pose(x3, y3, th3, t_ns, rows, head, n, stamp_ns, now_ns, lead_s, b3, b2, veh):
+    """The trailer pose captured at ``stamp_ns``, predicted to ``now_ns`` and ``lead_s`` beyond.
+
+    Pure pursuit on late positions steers for where the trailer was; this brings the pose forward with
+    the kinematics (1)-(3) over the ring of the last ``n`` tick records before ``head``
+    (:func:`record_tick`): each record's angles and command act from its time until the next record's
+    (the newest until ``now_ns``); the lead uses the angles ``b3``, ``b2`` of now and the newest command.
+    Time before the oldest record (the start of a run, or a pose older than the ring) is not predicted
+    over. The controller service (:class:`PosePredictor`) and the simulator both call this.
+    """
+    cap = t_ns.shape[0]
+    for j in range(n):
+        i = (head - n + j) % cap
+        start = max(t_ns[i], stamp_ns)
+        end = now_ns if j == n - 1 else min(t_ns[(i + 1) % cap], now_ns)
+        if end > start:
+            r = rows[i]
+            x3, y3, th3 = advance_pose(x3, y3, th3, (end - start) / 1e9, r[H_B3], r[H_B2], r[H_ALPHA], r[H_V], veh)
+    if lead_s > 0.0 and n > 0:
+        r = rows[(head - 1) % cap]
+        x3, y3, th3 = advance_pose(x3, y3, th3, lead_s, b3, b2, r[H_ALPHA], r[H_V], veh)
     return x3, y3, th3

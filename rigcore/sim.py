@@ -18,8 +18,8 @@ import numpy as np
 from numba import njit
 
 from .cascade import (
-    C_LEAD_S, C_PREDICT, H_ALPHA, H_B2, H_B3, H_SIZE, H_V, M_AE, M_B2E, M_B3D, M_B3E, M_DPATH, M_GX, M_GY, M_LEG,
-    M_S, M_SIZE, M_THE, advance_pose, cascade_reset, controller_tick, predict_from_ring, wrap_pi,
+    C_LEAD_S, C_PREDICT, H_SIZE, M_AE, M_B2E, M_B3D, M_B3E, M_DPATH, M_GX, M_GY, M_LEG, M_S, M_SIZE, M_THE,
+    cascade_reset, controller_tick, predict_pose, record_tick, wrap_pi,
 )
 from .lab import (
     E_HEADING_NOISE_RAD, E_POSE_DELAY_TICKS, E_POSE_EVERY, E_POSE_NOISE_M, E_SENSOR_NOISE_RAD, E_SENSOR_QUANT_RAD,
@@ -78,8 +78,10 @@ def simulate(
     # between a pose's capture and now
     predict = ctrl[C_PREDICT] > 0.0
     lead_s = ctrl[C_LEAD_S]
+    period_ns = int(round(dt * 1e9))
+    ring_t = np.zeros(delay + pose_every + 1, dtype=np.int64)
     ring = np.zeros((delay + pose_every + 1, H_SIZE))
-    last_alpha, last_v = 0.0, 0.0
+    head, n_rec = 0, 0
     while True:
         if nk > 0 and k < nk:
             m0, m1, m2, m3, m4 = p[0] + noise[k, 0], p[1] + noise[k, 1], p[2] + noise[k, 2], p[3] + noise[k, 3], p[4] + noise[k, 4]
@@ -104,9 +106,8 @@ def simulate(
         else:
             seen_tick = k
         if predict:
-            m0, m1, m2 = predict_from_ring(m0, m1, m2, ring, seen_tick, k, dt, veh)
-            if lead_s > 0.0:
-                m0, m1, m2 = advance_pose(m0, m1, m2, lead_s, m3, m4, last_alpha, last_v, veh)
+            m0, m1, m2 = predict_pose(m0, m1, m2, ring_t, ring, head, n_rec, seen_tick * period_ns, k * period_ns,
+                                      lead_s, m3, m4, veh)
         jack = abs(p[3]) >= beta3_lim or abs(p[4]) >= beta2_lim
         alpha = 0.0
         v = 0.0
@@ -117,9 +118,7 @@ def simulate(
                 m0, m1, m2, m3, m4,
             )
         if predict:
-            h = ring[k % ring.shape[0]]
-            h[H_B3], h[H_B2], h[H_ALPHA], h[H_V] = m3, m4, alpha, v
-            last_alpha, last_v = alpha, v
+            head, n_rec = record_tick(ring_t, ring, head, n_rec, k * period_ns, m3, m4, alpha, v)
         if record:
             r = rec[rows]
             r[0] = k * dt

@@ -240,37 +240,55 @@ def _history(veh, n_ticks, dt=DT):
     return np.array(states), np.array(rows)
 
 
+T0_NS = 1_700_000_000_000_000_000
+TICK_NS = 10_000_000
+
+
+def _predictor(veh, rows, capacity=512):
+    from rigcore.cascade import PosePredictor
+
+    pp = PosePredictor(veh, capacity=capacity)
+    for k, r in enumerate(rows):
+        pp.record(T0_NS + k * TICK_NS, *r)
+    return pp
+
+
+def _over_ticks(x, y, th, rows, first, last, veh):
+    """The reference: (1)-(3) tick by tick over ``rows[first:last]``, DT each."""
+    from rigcore.cascade import advance_pose
+
+    for j in range(first, last):
+        x, y, th = advance_pose(x, y, th, DT, *rows[j], veh)
+    return x, y, th
+
+
 def test_prediction_over_the_commands_since_capture_finds_the_pose_now(rig_cfg):
-    from rigcore.cascade import predict_from_ring
     from rigcore.model import veh_array
 
     veh = veh_array(rig_cfg.vehicle)
     states, rows = _history(veh, 60)
-    x, y, th = predict_from_ring(states[0, 0], states[0, 1], states[0, 2], rows, 0, 60, DT, veh)
+    x, y, th = _predictor(veh, rows).predict(states[0, 0], states[0, 1], states[0, 2], T0_NS, T0_NS + 60 * TICK_NS,
+                                             0.0, 0.0, 0.0)
     late = math.hypot(states[60, 0] - states[0, 0], states[60, 1] - states[0, 1])
     assert late > 0.1  # 0.6 s of travel: what the late pose misses
     assert math.hypot(x - states[60, 0], y - states[60, 1]) < 1e-3
     assert abs(th - states[60, 2]) < math.radians(0.1)
 
 
-def test_the_service_predictor_equals_the_simulators_ring(rig_cfg):
-    from rigcore.cascade import PosePredictor, predict_from_ring
+def test_the_predictor_integrates_exactly_the_ticks_since_capture(rig_cfg):
     from rigcore.model import veh_array
 
     veh = veh_array(rig_cfg.vehicle)
     states, rows = _history(veh, 80)
-    pp = PosePredictor(veh, capacity=64)  # smaller than the history: the ring wraps
-    t0 = 1_700_000_000_000_000_000
-    for k, r in enumerate(rows):
-        pp.record(t0 + k * 10_000_000, *r)
+    pp = _predictor(veh, rows, capacity=64)  # smaller than the history: the ring wraps
     k_pose, k_now = 30, 80
     x0, y0, th0 = states[k_pose, :3]
-    got = pp.predict(x0, y0, th0, t0 + k_pose * 10_000_000, t0 + k_now * 10_000_000, 0.0, 0.0, 0.0)
-    assert got == predict_from_ring(x0, y0, th0, rows, k_pose, k_now, DT, veh)
+    got = pp.predict(x0, y0, th0, T0_NS + k_pose * TICK_NS, T0_NS + k_now * TICK_NS, 0.0, 0.0, 0.0)
+    assert got == _over_ticks(x0, y0, th0, rows, k_pose, k_now, veh)
     # a pose of now is returned as it is; one older than the history predicts over what is there
-    assert pp.predict(x0, y0, th0, t0 + k_now * 10_000_000, t0 + k_now * 10_000_000, 0.0, 0.0, 0.0) == (x0, y0, th0)
-    oldest = pp.predict(x0, y0, th0, 0, t0 + k_now * 10_000_000, 0.0, 0.0, 0.0)
-    assert oldest == predict_from_ring(x0, y0, th0, rows, k_now - 64, k_now, DT, veh)
+    assert pp.predict(x0, y0, th0, T0_NS + k_now * TICK_NS, T0_NS + k_now * TICK_NS, 0.0, 0.0, 0.0) == (x0, y0, th0)
+    oldest = pp.predict(x0, y0, th0, 0, T0_NS + k_now * TICK_NS, 0.0, 0.0, 0.0)
+    assert oldest == _over_ticks(x0, y0, th0, rows, k_now - 64, k_now, veh)
 
 
 def test_pose_prediction_takes_the_lab_latency_out_of_the_loop():

@@ -280,7 +280,7 @@ def test_progress_line_counts_from_the_start_of_the_run():
 
 
 def test_lockstep_with_pose_prediction_equals_rig_sim(tmp_path):
-    """The controller service's PosePredictor and the simulator's ring give the same predicted poses."""
+    """The controller service (PosePredictor) and the simulator predict over the same records: the same trajectory."""
     from rigcore.runner import prepare, run_prepared
 
     sets = ["controller.predict_pose=true", "controller.prediction_lead_ms=40"]
