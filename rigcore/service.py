@@ -192,7 +192,6 @@ class TickDriver:
         self.on_message = on_message
         self.on_tick = on_tick
         self.ready = ready
-        self.participant = participant
         self.stats = LoopStats()
         self.trigger_key = trigger_key
         self._done_pub = Publisher(session, ctx.keys.tick_done(ctx.name), msgs.TickDone) if participant else None
@@ -229,37 +228,32 @@ class TickDriver:
                 self.stats.ticks += 1
                 self._publish_done(k, t_ns, last_seq)
 
+    def _take_inputs(self, deadline_ns: int) -> int | None:
+        """Hand inputs to ``on_message`` until the deadline or the first trigger, then what is already
+        waiting behind that trigger (a burst: frames held back, then released) so that the tick runs
+        once on the newest input; returns the first trigger's receive time, None for the deadline."""
+        triggered_ns = None
+        while True:
+            wait = 0.0 if triggered_ns is not None else (deadline_ns - time.monotonic_ns()) / 1e9
+            item = self.inbox.get(wait if wait > 0 else 0)
+            if item is None:
+                return triggered_ns
+            key, msg = item
+            if key != self._tick_key:
+                self.on_message(key, msg)
+            if key == self.trigger_key:
+                if triggered_ns is None:
+                    triggered_ns = self.inbox.last_recv_ns
+                else:
+                    self.stats.coalesced += 1
+
     def _run_realtime(self) -> None:
         period = self.ctx.period_ns
         t0 = time.monotonic_ns()
         nxt = t0
         k = 0
         while not self.stop:
-            # drain inputs until the deadline (or the trigger), then tick
-            triggered_ns = None
-            while True:
-                wait = (nxt - time.monotonic_ns()) / 1e9
-                item = self.inbox.get(wait if wait > 0 else 0)
-                if item is None:
-                    break
-                key, msg = item
-                if key != self._tick_key:
-                    self.on_message(key, msg)
-                if key == self.trigger_key:
-                    triggered_ns = self.inbox.last_recv_ns
-                    break
-            if triggered_ns is not None:
-                # a burst (frames held back, then released): what is already waiting joins this tick,
-                # so the tick uses the newest input instead of running once per stale one
-                while True:
-                    item = self.inbox.get(0)
-                    if item is None:
-                        break
-                    key, msg = item
-                    if key != self._tick_key:
-                        self.on_message(key, msg)
-                    if key == self.trigger_key:
-                        self.stats.coalesced += 1
+            triggered_ns = self._take_inputs(nxt)
             now = time.monotonic_ns()
             due = triggered_ns if triggered_ns is not None else nxt
             late_ms = (now - due) / 1e6
