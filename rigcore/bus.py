@@ -32,7 +32,7 @@ import msgspec
 import zenoh
 
 from . import msgs
-from .keys import Keys
+from .keys import Keys, type_for_key
 
 log = logging.getLogger(__name__)
 
@@ -266,19 +266,29 @@ class DecodeErrors:
         return failure
 
 
-def decode_sample(sample: zenoh.Sample, cls: type[M], errors: DecodeErrors) -> M | None:
-    """Decode a sample into ``cls``; ``None`` (counted in ``errors``) if it does not decode."""
-    data = sample.payload.to_bytes()
-    schema = schema_of(sample)
+def message_type(key: str, schema: str) -> type[msgs.Msg] | None:
+    """The message type of a sample: the one its rig key carries, else the one its encoding names
+    (a key the rig does not list), else None."""
+    return type_for_key(key) or msgs.BY_SCHEMA.get(schema)
+
+
+def decode_payload(key: str, schema: str, data: bytes, cls: type[M], errors: DecodeErrors) -> M | None:
+    """Decode the payload of a sample on ``key`` whose encoding names ``schema`` into ``cls``; ``None``
+    (reported to ``errors``) if the schema names another message or the bytes do not decode."""
     expected = msgs.schema_name(cls)
     if schema and schema != expected:
-        errors.report(str(sample.key_expr), schema, data, f"schema is not {expected}")
+        errors.report(key, schema, data, f"schema is not {expected}")
         return None
     try:
         return msgs.decode(cls, data)
     except (msgspec.ValidationError, msgspec.DecodeError) as exc:
-        errors.report(str(sample.key_expr), schema, data, str(exc))
+        errors.report(key, schema, data, str(exc))
         return None
+
+
+def decode_sample(sample: zenoh.Sample, cls: type[M], errors: DecodeErrors) -> M | None:
+    """Decode a sample into ``cls``; ``None`` (counted in ``errors``) if it does not decode."""
+    return decode_payload(str(sample.key_expr), schema_of(sample), sample.payload.to_bytes(), cls, errors)
 
 
 class SubscriptionClosed(Exception):

@@ -159,7 +159,8 @@ def test_undecodable_payloads_are_counted_and_reported_not_raised(open_client):
     assert keys.clock_tick in str(first) and "first bytes" in str(first)
 
 
-def test_handler_exceptions_do_not_reach_zenoh(open_client):
+def test_handler_exceptions_do_not_reach_zenoh(open_client, caplog):
+    """Zenoh would carry on after a raising callback too; what the bus adds is the log naming the key."""
     keys = Keys("t")
     a, b = open_client(), open_client()
     seen = threading.Event()
@@ -175,6 +176,23 @@ def test_handler_exceptions_do_not_reach_zenoh(open_client):
         pub.put(tick(0))
         pub.put(tick(1))
         assert seen.wait(5)
+    failed = [r for r in caplog.records if r.name == "rigcore.bus" and "handler of" in r.getMessage()]
+    assert len(failed) == 1 and keys.clock_tick in failed[0].getMessage() and "handler bug" in failed[0].exc_text
+
+
+def test_logger_viz_and_inbox_decode_alike():
+    """One decoding for every consumer: the type by the rig key (else the encoding's schema), and a
+    schema naming another message refused even when it would decode."""
+    keys = Keys("t")
+    assert bus.message_type(keys.mocap_frame, "rig.PlantTruth.v1") is msgs.MocapFrame
+    assert bus.message_type("elsewhere/x", "rig.PlantTruth.v1") is msgs.PlantTruth
+    assert bus.message_type("elsewhere/x", "") is None
+    errors = bus.DecodeErrors()
+    truth = msgs.encode(msgs.PlantTruth(stamp_ns=1, seq=0, x3_m=0.0, y3_m=0.0, theta3_rad=0.0, beta3_rad=0.0,
+                                        beta2_rad=0.0, alpha_rad=0.0, v_mps=0.0))
+    assert bus.decode_payload(keys.vehicle_truth, "rig.PlantTruth.v1", truth, msgs.PlantTruth, errors).seq == 0
+    assert bus.decode_payload(keys.vehicle_truth, "rig.RunEvent.v1", truth, msgs.PlantTruth, errors) is None
+    assert errors.count == 1 and "schema is not rig.PlantTruth.v1" in errors.last.error
 
 
 def test_publisher_refuses_the_wrong_type(open_client):

@@ -46,7 +46,9 @@ import msgspec
 import zenoh
 
 from rigcore import msgs
-from rigcore.bus import BusConfig, DecodeErrors, Publisher, bus_from, declare_alive, open_session
+from rigcore.bus import (
+    BusConfig, DecodeErrors, Publisher, bus_from, declare_alive, decode_payload, message_type, open_session,
+)
 from rigcore.config import (
     DEFAULT_CONFIG,
     REPO_ROOT,
@@ -56,7 +58,7 @@ from rigcore.config import (
     load_rig_config,
     parse_set,
 )
-from rigcore.keys import Keys, type_for_key
+from rigcore.keys import Keys
 from rigcore.mcap_io import Compression, RunWriter
 
 log = logging.getLogger("services.logger")
@@ -206,7 +208,7 @@ class Recorder:
     def _type_of(self, key: str, schema: str) -> type[msgs.Msg] | None:
         if key not in self._types:
             # A key the rig does not list can still be recorded when its encoding names a known schema.
-            self._types[key] = type_for_key(key) or msgs.BY_SCHEMA.get(schema)
+            self._types[key] = message_type(key, schema)
         return self._types[key]
 
     def record(self, key: str, data: bytes, encoding: zenoh.Encoding, recv_ns: int) -> msgs.Msg | None:
@@ -223,15 +225,9 @@ class Recorder:
         stats = self.per_key.get(key)
         if stats is None:
             stats = self.per_key[key] = KeyStats(schema=msgs.schema_name(cls))
-        if schema and schema != stats.schema:
+        msg = decode_payload(key, schema, data, cls, self.errors)
+        if msg is None:
             stats.decode_errors += 1
-            self.errors.report(key, schema, data, f"schema is not {stats.schema}")
-            return None
-        try:
-            msg = msgs.decode(cls, data)
-        except (msgspec.ValidationError, msgspec.DecodeError) as exc:
-            stats.decode_errors += 1
-            self.errors.report(key, schema, data, str(exc))
             return None
         seq = msg.seq
         if stats.last_seq < 0:

@@ -47,9 +47,10 @@ import rerun as rr
 import zenoh
 
 from rigcore import msgs
-from rigcore.bus import BusConfig, DecodeErrors, Publisher, bus_from, declare_alive, open_session, schema_of
+from rigcore.bus import (
+    BusConfig, DecodeErrors, Publisher, bus_from, declare_alive, decode_payload, message_type, open_session, schema_of,
+)
 from rigcore.config import ConfigError, VehicleParams, convert, load_rig_config, parse_set, split_overrides
-from rigcore.keys import type_for_key
 from rigcore.rerun_map import (
     APPLICATION_ID, MapperStats, RerunMapper, blueprint, disable_rerun_analytics, rerun_cli_path,
 )
@@ -204,21 +205,19 @@ class _Bridge:
         self._unknown_reported: set[str] = set()
 
     def handle(self, key: str, schema: str, data: bytes) -> None:
-        """Decode one sample (by the schema in its encoding, else by its key) and map it."""
+        """Decode one sample (by its key, else by the schema in its encoding) and map it."""
         if key == self.status_key:
             return
         self.stats.received += 1
-        cls = msgs.BY_SCHEMA.get(schema) or type_for_key(key)
+        cls = message_type(key, schema)
         if cls is None:
             self.stats.unknown_keys += 1
             if key not in self._unknown_reported:
                 self._unknown_reported.add(key)
                 log.warning("viz: no message type for %s (schema %r); ignoring it", key, schema)
             return
-        try:
-            msg = msgs.decode(cls, data)
-        except (msgspec.ValidationError, msgspec.DecodeError) as exc:
-            self.errors.report(key, schema, data, str(exc))
+        msg = decode_payload(key, schema, data, cls, self.errors)
+        if msg is None:
             self.stats.decode_errors = self.errors.count
             return
         self.stats.decoded += 1
