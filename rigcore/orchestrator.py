@@ -268,7 +268,7 @@ def run(opts: RunOptions) -> tuple[int, Path | None]:
 
         live_sub = watch_alive(router, keys, on_alive)
         inbox = Inbox(router, [keys.controller_state, keys.tick_done_any, keys.status("logger"),
-                               keys.event("controller"), keys.command])
+                               keys.event("controller")])
         pub_ctl = Publisher(router, keys.run_control, msgs.RunControl)
         pub_tick = Publisher(router, keys.clock_tick, msgs.ClockTick)
         pub_estop = Publisher(router, keys.estop, msgs.VehicleCommand)
@@ -377,14 +377,19 @@ def run(opts: RunOptions) -> tuple[int, Path | None]:
                         break
         progress.update(last_state, force=True)
         progress.close()
+        # the controller's stop command and its mode event, only now: 100 Hz of commands are not the
+        # orchestrator's business during the run (a subscriber on the router session sees them at once)
+        stopping = None if last_state is not None and last_state.mode in ("DONE", "STOPPED") else \
+            Inbox(router, [keys.command, keys.event("controller")])
         if status == "aborted":
             pub_estop.put(msgs.VehicleCommand(stamp_ns=rig_now_ns(), seq=0, mode="stop", alpha_rad=0.0, v_mps=0.0,
                                               tick=-1, reason=detail))
             control("abort", detail)
         else:
             control("stop", status)
-        if last_state is None or last_state.mode not in ("DONE", "STOPPED"):
-            _wait_controller_stopped(inbox, alive, alive_lock)
+        if stopping is not None:
+            _wait_controller_stopped(stopping, alive, alive_lock)
+            stopping.close()
         control("finish")
         _wait_logger_finished(inbox, orch)
         live_sub.undeclare()
@@ -395,7 +400,7 @@ def run(opts: RunOptions) -> tuple[int, Path | None]:
         restore()
 
     try:
-        summary = summarise_run(run_dir, sc, cfg, status, detail, opts, seed, clock)
+        summary = summarise_run(run_dir, sc, cfg, status, detail, opts, seed, clock, keys.vehicle_truth)
     except Exception as exc:  # the recording is complete: say what failed instead of leaving no summary
         summary = {"scenario": sc.name, "status": status, "detail": detail, "passed": False, "criteria": [],
                    "error": f"summary failed: {exc!r}; `scenario report {run_dir}` reads the recording",
@@ -506,12 +511,13 @@ def _wait_logger_finished(inbox: Inbox, orch: Orchestra) -> None:
             return
 
 
-def trailer_states_from_mcap(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Times [s] and states (N, 5) from the recorded plant truth (simulation) of a run."""
+def trailer_states_from_mcap(path: Path, truth_topic: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Times [s] and states (N, 5) from the recorded plant truth (simulation) of a run; with its topic
+    given, only that channel is decoded."""
     from .mcap_io import read_messages
 
     t, rows = [], []
-    for rec in read_messages(path):
+    for rec in read_messages(path, topics=None if truth_topic is None else [truth_topic]):
         m = rec.message
         if isinstance(m, msgs.PlantTruth):
             t.append(m.stamp_ns / 1e9)
@@ -519,12 +525,14 @@ def trailer_states_from_mcap(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(t), np.asarray(rows, dtype=np.float64).reshape(-1, 5)
 
 
-def summarise_run(run_dir: Path, sc, cfg, status: str, detail: str, opts: RunOptions, seed: int, clock: str) -> dict:
+def summarise_run(run_dir: Path, sc, cfg, status: str, detail: str, opts: RunOptions, seed: int, clock: str,
+                  truth_topic: str) -> dict:
     from .metrics import summarise
     from .runner import run_scenario
 
     mcap_path = run_dir / "run.mcap"
-    t, states = trailer_states_from_mcap(mcap_path) if mcap_path.exists() else (np.zeros(0), np.zeros((0, 5)))
+    t, states = (trailer_states_from_mcap(mcap_path, truth_topic) if mcap_path.exists()
+                 else (np.zeros(0), np.zeros((0, 5))))
     nominal = run_scenario(sc, cfg)
     if len(states):
         # realtime stamps are wall clock: the run's time is counted from its first sample
