@@ -20,35 +20,21 @@ loop's (15) sees the brick's sensors at once), and the events (drops, occlusion,
 
 from __future__ import annotations
 
-import math
 
-from rigcore.config import ConfigError, RigConfig, convert
+from rigcore.config import RigConfig, convert
 from rigcore.lab import LabEffects
 
 from .nxt.emulator import build_config
-from .qtm.emulator import EmulatorFaults
-from .qtm.source import QtmConfig
-
-
-def pose_rate_hz(capture_hz: float, rate: str) -> float:
-    """Frames per second the ingest receives for ``StreamFrames`` ``rate`` at ``capture_hz``."""
-    rate = rate.lower()
-    if rate.startswith("frequency:"):
-        return min(capture_hz, float(rate.split(":", 1)[1]))
-    if rate.startswith("frequencydivisor:"):
-        return capture_hz / float(rate.split(":", 1)[1])
-    return capture_hz
+from .qtm.emulator import QtmEmulatorConfig
+from .qtm.source import QtmConfig, stream_rate_hz
 
 
 def lab_effects(cfg: RigConfig) -> LabEffects:
     """The compiled-simulator effects of the emulated lab configured in ``cfg``; errors name the key."""
     nxt = build_config(cfg.services.get("nxt_emulator", {})).faults
-    qsec = cfg.services.get("qtm_emulator", {})
-    qf = convert(qsec.get("faults", {}), EmulatorFaults, "rig config [services.qtm_emulator.faults]")
-    capture_hz = float(qsec.get("capture_hz", 100.0))
+    qtm = convert(cfg.services.get("qtm_emulator", {}), QtmEmulatorConfig, "rig config [services.qtm_emulator]")
+    qf = qtm.faults
     ingest = convert(cfg.services.get("mocap", {}).get("qtm", {}), QtmConfig, "rig config [services.mocap.qtm]")
-    if not (math.isfinite(capture_hz) and capture_hz > 0):
-        raise ConfigError(f"rig config [services.qtm_emulator] capture_hz: must be > 0, got {capture_hz}")
     return LabEffects(
         steer_lag_ms=nxt.steer_lag_ms,
         steer_rate_dps=nxt.steer_rate_dps,
@@ -56,7 +42,7 @@ def lab_effects(cfg: RigConfig) -> LabEffects:
         sensor_quant_deg=nxt.sensor_quant_deg,
         sensor_noise_deg=nxt.sensor_noise_deg,
         pose_latency_ms=qf.latency_ms + (nxt.rtt_min_ms + nxt.rtt_max_ms) / 4.0,
-        pose_rate_hz=pose_rate_hz(capture_hz, ingest.stream_rate),
+        pose_rate_hz=stream_rate_hz(ingest.stream_rate, qtm.capture_hz),
         pose_noise_m=qf.noise_pos_mm / 1000.0,
         heading_noise_deg=qf.noise_heading_deg,
     )

@@ -184,7 +184,7 @@ def test_scenario_validate_checks_the_emulated_lab_sections(tmp_path, capsys):
     bad.write_text((CONFIG_DIR / "paper_lab.toml").read_text().replace("latency_ms = 600.0", "latency = 600.0"))
     assert scenario_main(["validate", "eight", "--config", str(bad)]) == 2
     err = capsys.readouterr().err
-    assert str(bad) in err and "services.qtm_emulator.faults" in err and "latency" in err
+    assert str(bad) in err and "services.qtm_emulator]: faults:" in err and "`latency`" in err
     assert scenario_main(["validate", "eight", "--config", str(CONFIG_DIR / "paper_lab.toml")]) == 0
 
 

@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.lab import lab_effects, pose_rate_hz
+from drivers.lab import lab_effects
 from drivers.nxt.emulator import Steering
 from rigcore.cascade import Cascade
 from rigcore.cli.rig import main as rig_main
@@ -150,14 +150,17 @@ def test_lab_effects_are_the_emulators_faults():
 
 
 def test_stream_rates():
-    assert pose_rate_hz(100.0, "allframes") == 100.0
-    assert pose_rate_hz(100.0, "frequency:200") == 100.0
-    assert pose_rate_hz(100.0, "FrequencyDivisor:4") == 25.0
+    from drivers.qtm.source import stream_rate_hz
+
+    assert stream_rate_hz("allframes", 100.0) == 100.0
+    assert stream_rate_hz("frequency:200", 100.0) == 100.0
+    assert stream_rate_hz("FrequencyDivisor:4", 100.0) == 25.0
+    assert stream_rate_hz("frequency:50", 100.0) == 50.0
 
 
 def test_a_wrong_fault_key_is_named():
     cfg = load_rig_config(PAPER_LAB, parse_set(["services.qtm_emulator.faults.latency=5"]))
-    with pytest.raises(ConfigError, match=r"services\.qtm_emulator\.faults.*latency"):
+    with pytest.raises(ConfigError, match=r"services\.qtm_emulator\]: faults: .*`latency`"):
         lab_effects(cfg)
 
 

@@ -214,6 +214,16 @@ def parse_parameters(xml_text: str, require_z_up: bool) -> tuple[list[str], floa
     return names, capture_hz, euler_names
 
 
+def stream_rate_hz(rate: str, capture_hz: float) -> float:
+    """Frames per second a stream at ``rate`` delivers when QTM captures at ``capture_hz``."""
+    m = _RATE.match(rate.lower())
+    if m is None or m.group(1) == "allframes":
+        return capture_hz
+    if m.group(3):
+        return capture_hz / int(m.group(3))
+    return min(capture_hz, float(m.group(2)))
+
+
 def expected_step(rate: str, capture_hz: float) -> int:
     """Frame-number step of a stream at ``rate`` (largest step that is not a gap)."""
     m = _RATE.match(rate)
