@@ -181,10 +181,16 @@ def decode_wire(data: bytes) -> tuple[MessageSpec, tuple[int, ...]]:
     return spec, tuple(wire)
 
 
+def values(spec: MessageSpec, wire: tuple[int, ...]) -> dict[str, float]:
+    """Physical values (rad, m/s, ms, mV; integers as floats) of a message's integer fields: each
+    divided by its scale, as rig.nxc divides."""
+    return {f.name: w / f.scale for f, w in zip(spec.fields, wire)}
+
+
 def decode(data: bytes) -> tuple[MessageSpec, dict[str, float]]:
-    """Tag and physical values (rad, m/s, ms, mV; integers as floats) of a message."""
+    """Tag and physical values (:func:`values`) of a message."""
     spec, wire = decode_wire(data)
-    return spec, {f.name: w / f.scale for f, w in zip(spec.fields, wire)}
+    return spec, values(spec, wire)
 
 
 def seq_after(a: int, b: int) -> int:

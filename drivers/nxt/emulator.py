@@ -192,16 +192,17 @@ class BrickProgram:
             self.rejected += 1
             return False
         # the values as the brick sees them: integers scaled back, exactly as rig.nxc divides
+        v = contract.values(spec, wire)
         if spec is contract.REF:
             self.cmd_seq = wire[0]
-            self.mem[M_AE], self.mem[M_B3E], self.mem[M_B2E] = wire[1] / 1000.0, wire[2] / 1000.0, wire[3] / 1000.0
-            self.mem[M_LB3], self.mem[M_LB2] = wire[4] / 1000.0, wire[5] / 1000.0
-            self.v_mps = wire[6] / 1000.0
+            self.mem[M_AE], self.mem[M_B3E], self.mem[M_B2E] = v["alpha_e"], v["beta3e"], v["beta2e"]
+            self.mem[M_LB3], self.mem[M_LB2] = v["L_beta3"], v["L_beta2"]
+            self.v_mps = v["v"]
             self.mode = self.MODE_BRICK
         elif spec is contract.STEER:
             self.cmd_seq = wire[0]
-            self.alpha_host = wire[1] / 1000.0
-            self.v_mps = wire[2] / 1000.0
+            self.alpha_host = v["alpha"]
+            self.v_mps = v["v"]
             self.mode = self.MODE_HOST
         elif spec is contract.CONFIG:
             self.watchdog_ms = wire[1]

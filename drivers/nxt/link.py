@@ -583,8 +583,9 @@ class SerialLink:
                 self._counts["sensor_errors"] += 1
             self._tel_flags = flags
             self._counts["telemetry"] += 1
+            v = contract.values(spec, wire)
             self._reading = LinkReading(
-                t["beta3"] / 1000.0, t["beta2"] / 1000.0, t["alpha"] / 1000.0, t["v"] / 1000.0, link_ok=True,
+                v["beta3"], v["beta2"], v["alpha"], v["v"], link_ok=True,
                 rtt_ms=self._rtt_ms[-1] if self._rtt_ms else None, battery_mv=t["battery"],
             )
             self._have_telemetry = True
