@@ -612,11 +612,7 @@ class BrickEmulator:
                 return Status.ILLEGAL_MAILBOX, b""
             if self.program is None:
                 return Status.NO_PROGRAM, b""
-            q = self.mailboxes[req.inbox]
-            if len(q) >= self.cfg.mailbox_depth:
-                q.popleft()
-                self.stats.mailbox_overflows += 1
-            q.append(req.message)
+            self._post(req.inbox, req.message)
             return Status.SUCCESS, b""
         if op == Opcode.MESSAGE_READ:
             try:
@@ -706,12 +702,16 @@ class BrickEmulator:
             x = q * round(x / q)
         return x
 
-    def _outbox(self, message: bytes) -> None:
-        q = self.mailboxes[contract.OUTBOX_TELEMETRY]
+    def _post(self, box: int, message: bytes) -> None:
+        """Queue a message in a mailbox; a full one drops its oldest, as the firmware does."""
+        q = self.mailboxes[box]
         if len(q) >= self.cfg.mailbox_depth:
             q.popleft()
             self.stats.mailbox_overflows += 1
         q.append(message)
+
+    def _outbox(self, message: bytes) -> None:
+        self._post(contract.OUTBOX_TELEMETRY, message)
 
     def _tick(self, now: float) -> None:
         dt = self.cfg.period_ms / 1000.0
