@@ -703,7 +703,7 @@ class BrickEmulator:
         return x
 
     def _post(self, box: int, message: bytes) -> None:
-        """Queue a message in a mailbox; a full one drops its oldest, as the firmware does."""
+        """Queue a message in a mailbox; a full one drops its oldest (counted)."""
         q = self.mailboxes[box]
         if len(q) >= self.cfg.mailbox_depth:
             q.popleft()
