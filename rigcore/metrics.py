@@ -26,6 +26,16 @@ DEVIATION_WINDOW_M = 0.5
 """Progress window of the dolly/truck deviation match [m]: ample for 2 cm per 10 ms steps."""
 
 
+STEERING_LIMIT_TOL_RAD = 1e-6
+"""A commanded |alpha| this close to the limit is at it: (11) and pure pursuit saturate to exactly the
+limit; the tolerance absorbs the deg -> rad rounding and the mrad of the NXT contract's telemetry."""
+
+
+def at_steering_limit(alpha_rad: np.ndarray, limit_rad: float) -> np.ndarray:
+    """Samples whose commanded steering is at the limit (report, its figures, the designer)."""
+    return np.abs(alpha_rad) >= limit_rad - STEERING_LIMIT_TOL_RAD
+
+
 def error_stats(err_m: np.ndarray) -> dict:
     """``{"mean_cm", "max_cm", "rms_cm"}`` of a distance series [m]."""
     if err_m.size == 0:

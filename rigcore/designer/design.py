@@ -25,7 +25,7 @@ from ..config import ConfigError, RigConfig, convert
 from ..footprint import BODIES, footprints, obstacle_rect, rects_overlap
 from ..gains import GainSchedule, load_schedule
 from ..lab import LabEffects
-from ..metrics import body_paths, summarise, trailer_error_m
+from ..metrics import at_steering_limit, body_paths, summarise, trailer_error_m
 from ..runner import prepare, run_prepared
 from ..scenario import Scenario, validate_scenario
 from ..sim import REC_COLUMNS
@@ -262,8 +262,7 @@ class DesignSimulator:
         look = [np.round(part, nd).tolist() for part in np.split(look_xy, cuts) if len(part)]
 
         alpha = rec[:, _COL["alpha_rad"]]
-        # (11) and pure pursuit saturate to exactly +-limit; the tolerance only absorbs the deg->rad rounding
-        at_limit = np.abs(alpha) >= veh.alpha_limit_rad * (1.0 - 1e-9)
+        at_limit = at_steering_limit(alpha, veh.alpha_limit_rad)
         dt = 1.0 / self.cfg.sim.lq_rate_hz
         limit_runs = _runs(at_limit)
         sat_paths = [np.round(paths["truck"][_decimated(b - a + 1, st.path_every) + a], nd).tolist()

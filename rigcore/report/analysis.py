@@ -28,7 +28,7 @@ import msgspec
 import numpy as np
 
 from .. import msgs
-from ..metrics import DEVIATION_WINDOW_M, body_paths, summarise, trailer_error_m
+from ..metrics import DEVIATION_WINDOW_M, at_steering_limit, body_paths, summarise, trailer_error_m
 from ..path import deviation_along
 from .data import RunData
 
@@ -167,7 +167,7 @@ def angles(run: RunData) -> dict:
     out["alpha_limit_deg"] = veh.alpha_limit_deg
     if st is not None and len(st):
         alpha = st.cols["alpha_rad"]
-        at = np.abs(alpha) >= lim - 1e-6
+        at = at_steering_limit(alpha, lim)
         dur = _durations(st.t_s)
         total = float(np.sum(dur))
         out["steering_limit_s"] = float(np.sum(dur[at]))

@@ -19,6 +19,7 @@ from matplotlib.patches import Polygon
 from matplotlib.ticker import LogFormatter, NullFormatter
 
 from ..footprint import BODIES, footprints, obstacle_rect
+from ..metrics import at_steering_limit
 from .analysis import Curves
 from .data import RunData
 
@@ -204,7 +205,7 @@ def fig_angles(run: RunData, ang: dict, *, max_points: int, dpi: int) -> tuple[b
     if st is not None and len(st):
         alpha = st.cols["alpha_rad"]
         axa.plot(*envelope(st.t_s, deg(alpha), max_points), lw=0.9, color="tab:blue", label="alpha commanded (11)")
-        spans = intervals(st.t_s, np.abs(alpha) >= math.radians(lim) - 1e-6, max_points // 10)
+        spans = intervals(st.t_s, at_steering_limit(alpha, run.config.vehicle.alpha_limit_rad), max_points // 10)
         if spans:
             axa.broken_barh(spans, (-lim, 2 * lim), facecolors="tab:red", alpha=0.12,
                             label=f"at the limit {ang['steering_limit_s']:.1f} s")
