@@ -37,6 +37,9 @@ class MocapSource(Protocol):
         """Begin; a source with its own receive thread hands each frame to ``sink`` at once (tick-driven
         sources ignore it and keep answering :meth:`frames`)."""
 
+    def wait_ready(self, timeout_s: float) -> None:
+        """Block until the source delivers frames; ``ConnectionError`` naming it after ``timeout_s`` [s]."""
+
     def health(self) -> tuple[str, dict[str, float]] | None:
         """State and counters for the service's status; None when there is nothing to report."""
 
@@ -48,6 +51,9 @@ class _TickDriven:
 
     def start(self, sink: FrameSink | None) -> None:
         pass
+
+    def wait_ready(self, timeout_s: float) -> None:
+        pass  # frames come from the tick, as soon as it runs
 
     def health(self) -> tuple[str, dict[str, float]] | None:
         return None

@@ -441,7 +441,7 @@ def test_source_names_a_missing_body_and_keeps_trying(emulator, source):
     assert "dolly -> 'Dolly_X'" in stats.last_error and "Trailer_A" in stats.last_error
     assert stats.frames == 0
     with pytest.raises(ConnectionError, match=r"127\.0\.0\.1:\d+ within 0\.01 s.*Dolly_X"):
-        src.wait_streaming(0.01)
+        src.wait_ready(0.01)
 
 
 def test_source_refuses_a_project_that_is_not_z_up():

@@ -317,7 +317,7 @@ class QualisysSource:
                                    f"(state {s.state}, frames {s.frames}, last error: {s.last_error or 'none'})")
             return self.stats
 
-    def wait_streaming(self, timeout_s: float) -> None:
+    def wait_ready(self, timeout_s: float) -> None:
         """Block until the first frame arrived; ``ConnectionError`` naming host, port and the last error."""
         try:
             self.wait_until(lambda s: s.frames > 0, timeout_s)

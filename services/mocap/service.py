@@ -157,8 +157,7 @@ def run(ctx: Context, stop: StopFlag) -> None:
         svc = MocapService(ctx, scfg, session)
         svc.source.start(svc.publish_now)
         try:
-            if isinstance(svc.source, QualisysSource):
-                svc.source.wait_streaming(scfg.qtm.startup_timeout_s)
+            svc.source.wait_ready(scfg.qtm.startup_timeout_s)
             driver = TickDriver(ctx, session, inbox, stop, svc.on_message, svc.on_tick, svc.ready)
             token = announce(session, ctx)
             try:
