@@ -68,7 +68,6 @@ class SimMocap(_TickDriven):
     def __init__(self, cfg: SimMocapConfig, veh: np.ndarray, period_ns: int, seed: int):
         self.cfg = cfg
         self.veh = veh
-        self.period_ns = period_ns
         self.delay_ticks = int(round(cfg.latency_ms * 1e6 / period_ns))
         self.noise = MocapNoise(cfg, seed)
         self.history: collections.deque = collections.deque(maxlen=self.delay_ticks + 1)

@@ -120,10 +120,6 @@ class RunWriter:
         else:
             self._stream.flush()
 
-    def bytes_written(self) -> int:
-        """Size of the file so far, as written to the stream [bytes]."""
-        return self._stream.tell()
-
     def finish(self) -> None:
         """Write the summary and indexes, flush, and close a file opened here; idempotent."""
         if self.finished:

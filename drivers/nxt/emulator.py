@@ -831,7 +831,7 @@ def build_config(section: dict, preset: str | None = None, overrides: list[str] 
     return msgspec.structs.replace(convert(section, EmulatorConfig, where), faults=fault_cfg)
 
 
-def _truth_publisher(session, rig_id: str, veh: np.ndarray):
+def _truth_publisher(session, rig_id: str):
     from rigcore import msgs
     from rigcore.bus import Publisher
     from rigcore.keys import Keys
@@ -895,7 +895,7 @@ def main(argv: list[str] | None = None) -> int:
         on_state = None
         if bus is not None:
             session = open_session(bus)
-            on_state = _truth_publisher(session, args.rig_id, veh)
+            on_state = _truth_publisher(session, args.rig_id)
         emu = BrickEmulator(transport, veh, sc.start_state(), sc.seed if args.seed is None else args.seed, cfg,
                             rig.sim.plant_substeps, on_state)
         if session is not None:

@@ -34,7 +34,9 @@ from rigcore.gains import load_schedule
 from rigcore.model import veh_array
 from rigcore.path import distance_to_segments, unique_segments
 from rigcore.runner import controller_params
-from rigcore.service import Context, Inbox, StopFlag, TickDriver, announce, common_parser, open_service, service_main
+from rigcore.service import (
+    Context, Inbox, LoopStats, StopFlag, TickDriver, announce, common_parser, open_service, service_main,
+)
 
 
 class ControllerServiceConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -89,13 +91,12 @@ class ControllerService:
         self.pose_stamp_ns: int | None = None
         self.beta: tuple[float, float] | None = None
         self.alpha = 0.0
-        self.v = 0.0
         self.hold_since_ns = 0
         self.done_ticks = {"mocap": -1, "vehicle": -1}
         self.announced_seq = {"mocap": -1, "vehicle": -1}
         self.received_seq = {"mocap": -1, "vehicle": -1}
-        self.lateness_ms = 0.0
-        self.overruns = 0
+        self.loop = LoopStats()
+        """The tick driver's timing (it replaces this with its own once it exists)."""
         self.t_ns = 0
 
     # -- inputs -----------------------------------------------------------------------------------
@@ -174,7 +175,6 @@ class ControllerService:
                 if done:
                     self._set_mode("DONE", "")
                     v = 0.0
-        self.v = v
         if self.predict and self.beta is not None:
             self.predictor.record(t_ns, self.beta[0], self.beta[1], self.alpha, v)
         m = self.cascade.mem
@@ -196,8 +196,8 @@ class ControllerService:
             alpha_e_rad=float(m[M_AE]), beta2e_rad=float(m[M_B2E]), theta_e_rad=float(m[M_THE]),
             look_x_m=float(m[M_GX]), look_y_m=float(m[M_GY]), s_m=float(m[M_S]), path_length_m=self.path.length_m,
             tracking_error_m=err if math.isfinite(err) else -1.0, leg=int(m[M_LEG]),
-            mocap_age_ms=age_ms if math.isfinite(age_ms) else -1.0, loop_lateness_ms=self.lateness_ms,
-            overruns=self.overruns, guard=self.guard,
+            mocap_age_ms=age_ms if math.isfinite(age_ms) else -1.0, loop_lateness_ms=self.loop.last_lateness_ms,
+            overruns=self.loop.overruns, guard=self.guard,
             pursuit_x_m=used[0] if used else None, pursuit_y_m=used[1] if used else None,
             pursuit_theta_rad=used[2] if used else None,
         ))
@@ -223,13 +223,7 @@ def run(ctx: Context, stop: StopFlag) -> None:
         svc = ControllerService(ctx, scfg, session)
         driver = TickDriver(ctx, session, inbox, stop, svc.on_message, svc.on_tick, svc.ready,
                             trigger_key=k.mocap_frame if scfg.trigger == "mocap" else None)
-
-        def on_tick(kk: int, t_ns: int) -> int:
-            svc.lateness_ms = driver.stats.last_lateness_ms
-            svc.overruns = driver.stats.overruns
-            return svc.on_tick(kk, t_ns)
-
-        driver.on_tick = on_tick
+        svc.loop = driver.stats
         token = announce(session, ctx)
         try:
             driver.run()

@@ -296,7 +296,7 @@ def run(cfg: VizConfig, stop_event: threading.Event) -> VizStats:
             except queue.Empty:
                 break
             bridge.handle(*item)
-        bridge.mapper.close()
+        bridge.mapper.close()  # idempotent: the finally below closes it when the loop raised
         publish_status("stopped")
     finally:
         bridge.mapper.close()
