@@ -16,6 +16,7 @@ import msgspec
 import numpy as np
 
 from rigcore import msgs
+from rigcore.config import ConfigError
 from rigcore.measurement import BODY_ORDER, MocapNoise, SimMocapConfig
 from rigcore.model import body_poses
 
@@ -153,3 +154,17 @@ class ReplayMocap(_TickDriven):
 
 MOCAP_SOURCES = ("sim", "replay", "qtm")
 """Sources the mocap service accepts (``--mocap``): ``sim``, ``replay:FILE.mcap``, ``qtm``."""
+SOURCE_SYNTAX = "sim, replay:FILE, qtm"
+
+
+def parse_source(source: str) -> tuple[str, str]:
+    """``(kind, argument)`` of a ``--mocap`` value (the service and ``scenario run`` check it alike);
+    ``ConfigError`` saying what is wrong."""
+    kind, _, arg = source.partition(":")
+    if kind not in MOCAP_SOURCES:
+        raise ConfigError(f"--mocap {source!r}: unknown source; valid: {SOURCE_SYNTAX}")
+    if kind == "replay" and not arg:
+        raise ConfigError("--mocap replay needs a file: --mocap replay:runs/.../run.mcap")
+    if kind == "qtm" and arg:
+        raise ConfigError(f"--mocap {source!r}: qtm takes no argument; set services.mocap.qtm.host / .port")
+    return kind, arg

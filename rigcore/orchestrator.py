@@ -34,10 +34,8 @@ from .scenario import SCENARIO_SECTIONS, load_scenario, resolve
 from .service import CLOCK_MODES, Inbox, now_run_dir
 
 LOCKSTEP_PARTICIPANTS = ("vehicle", "mocap", "controller")
-MOCAP_CHOICES = ("sim", "replay", "qtm")
 REALTIME_ONLY = {"mocap": ("qtm",), "vehicle": ("nxt",)}
 """Real protocols run on the wall clock: choosing one makes realtime the default clock."""
-VEHICLE_CHOICES = ("sim", "nxt")
 READY_TIMEOUT_S = 120.0
 """Services compile nothing at start when numba's cache is warm; a cold cache takes tens of seconds."""
 TICK_TIMEOUT_S = 20.0
@@ -78,17 +76,15 @@ def resolve_clock(opts: RunOptions) -> str:
 def check_choices(opts: RunOptions) -> None:
     if opts.clock is not None and opts.clock not in CLOCK_MODES:
         raise ConfigError(f"--clock {opts.clock!r}: unknown; valid: {', '.join(CLOCK_MODES)}")
-    kind = opts.mocap.split(":", 1)[0]
-    if kind not in MOCAP_CHOICES:
-        raise ConfigError(f"--mocap {opts.mocap!r}: unknown source; valid: sim, replay:FILE, qtm")
-    if kind == "replay":
-        path = opts.mocap.partition(":")[2]
-        if not path:
-            raise ConfigError("--mocap replay needs a file: --mocap replay:runs/.../run.mcap")
-        if not Path(path).is_file():
-            raise ConfigError(f"--mocap {opts.mocap}: {path}: no such recording")
-    if opts.vehicle not in VEHICLE_CHOICES:
-        raise ConfigError(f"--vehicle {opts.vehicle!r}: unknown backend; valid: {', '.join(VEHICLE_CHOICES)}")
+    # the services' own tables and checks, before any process starts
+    from drivers.mocap import parse_source
+    from drivers.vehicle import VEHICLE_BACKENDS
+
+    kind, path = parse_source(opts.mocap)
+    if kind == "replay" and not Path(path).is_file():
+        raise ConfigError(f"--mocap {opts.mocap}: {path}: no such recording")
+    if opts.vehicle not in VEHICLE_BACKENDS:
+        raise ConfigError(f"--vehicle {opts.vehicle!r}: unknown backend; valid: {', '.join(VEHICLE_BACKENDS)}")
 
 
 class Progress:

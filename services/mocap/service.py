@@ -22,7 +22,7 @@ from typing import Callable
 
 import msgspec
 
-from drivers.mocap import MOCAP_SOURCES, MocapSource, ReplayMocap, SimMocap
+from drivers.mocap import SOURCE_SYNTAX, MocapSource, ReplayMocap, SimMocap, parse_source
 from rigcore.measurement import SimMocapConfig, validate_sim_mocap
 from drivers.qtm.source import QtmConfig, QualisysSource
 from rigcore import msgs
@@ -30,9 +30,6 @@ from rigcore.bus import Publisher
 from rigcore.config import ConfigError, convert
 from rigcore.model import veh_array
 from rigcore.service import Context, Inbox, StopFlag, TickDriver, announce, common_parser, open_service, service_main
-
-SOURCE_SYNTAX = "sim, replay:FILE, qtm"
-
 
 class MocapServiceConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """``[services.mocap]`` of the rig config."""
@@ -50,13 +47,7 @@ class MocapServiceConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unkno
 def service_config(ctx: Context) -> MocapServiceConfig:
     cfg = convert(ctx.cfg.services.get("mocap", {}), MocapServiceConfig, "rig config [services.mocap]")
     source = ctx.extra.get("source") or cfg.source
-    kind, _, arg = source.partition(":")
-    if kind not in MOCAP_SOURCES:
-        raise ConfigError(f"--mocap {source!r}: unknown source; valid: {SOURCE_SYNTAX}")
-    if kind == "replay" and not arg:
-        raise ConfigError("--mocap replay needs a file: replay:runs/.../run.mcap")
-    if kind == "qtm" and arg:
-        raise ConfigError(f"--mocap {source!r}: qtm takes no argument; set services.mocap.qtm.host / .port")
+    kind, _ = parse_source(source)
     if kind == "qtm" and ctx.clock != "realtime":
         raise ConfigError("--mocap qtm needs --clock realtime: a Qualisys stream runs on its own clock, "
                           "not the lockstep one")
