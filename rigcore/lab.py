@@ -126,11 +126,16 @@ def steer_step(st, target_rad, dt_s, lag_s, rate_rad_s, half_play_rad, limit_rad
 
 
 @njit(cache=True)
+def quantise(x, quant_rad):
+    """An angle sensor's resolution: ``x`` to the nearest multiple of ``quant_rad`` (0: exact)."""
+    return quant_rad * round(x / quant_rad) if quant_rad > 0.0 else x
+
+
+@njit(cache=True)
 def sense_angle(true_rad, quant_rad, noise_rad):
-    """An angle sensor: Gaussian noise (numba's generator, seeded by the caller), then quantisation."""
+    """An angle sensor: Gaussian noise (numba's generator, seeded by the caller), then :func:`quantise`
+    (the brick emulator draws its noise from its own generator and quantises the same way)."""
     x = true_rad
     if noise_rad > 0.0:
         x += noise_rad * np.random.standard_normal()
-    if quant_rad > 0.0:
-        x = quant_rad * round(x / quant_rad)
-    return x
+    return quantise(x, quant_rad)

@@ -45,7 +45,7 @@ import msgspec
 import numpy as np
 
 from rigcore.cascade import M_AE, M_B2E, M_B3E, M_DIR, M_LB2, M_LB3, M_SIZE, lq_update
-from rigcore.lab import S_SERVO, S_SIZE, S_WHEEL, steer_step
+from rigcore.lab import S_SIZE, S_WHEEL, quantise, steer_step
 from rigcore.model import propagate
 
 from . import codec, contract
@@ -258,10 +258,6 @@ class Steering:
         self.half_play = backlash_rad / 2.0
         self.limit = limit_rad
         self.st = np.zeros(S_SIZE)
-
-    @property
-    def servo_rad(self) -> float:
-        return float(self.st[S_SERVO])
 
     @property
     def wheel_rad(self) -> float:
@@ -697,10 +693,7 @@ class BrickEmulator:
         x = true_rad
         if self.f.sensor_noise_deg > 0:
             x += math.radians(self.f.sensor_noise_deg) * float(self.rng_noise.standard_normal())
-        q = math.radians(self.f.sensor_quant_deg)
-        if q > 0:
-            x = q * round(x / q)
-        return x
+        return quantise(x, math.radians(self.f.sensor_quant_deg))
 
     def _post(self, box: int, message: bytes) -> None:
         """Queue a message in a mailbox; a full one drops its oldest (counted)."""
