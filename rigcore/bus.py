@@ -25,6 +25,7 @@ import logging
 import re
 import socket
 import threading
+import time
 from dataclasses import dataclass
 from typing import Callable, Generic, Iterable, Iterator, Literal, TypeVar
 
@@ -264,6 +265,32 @@ class DecodeErrors:
         if self._on_error is not None:
             self._on_error(failure)
         return failure
+
+
+class StatusPublisher:
+    """A service's ``<service>/status`` (:class:`~rigcore.msgs.ServiceStatus`), ``seq`` from 0.
+
+    :meth:`put` publishes now; :meth:`put_every` at most once per period of the caller's clock (the
+    tick time), for the health a service reports while it runs.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: Keys, service: str):
+        self.service = service
+        self._pub = Publisher(session, keys.status(service), msgs.ServiceStatus)
+        self._seq = 0
+        self._next_ns: int | None = None
+
+    def put(self, state: str, counters: dict[str, float], stamp_ns: int | None = None) -> None:
+        self._pub.put(msgs.ServiceStatus(stamp_ns=time.time_ns() if stamp_ns is None else stamp_ns, seq=self._seq,
+                                         service=self.service, state=state, counters=counters))
+        self._seq += 1
+
+    def due(self, t_ns: int, period_s: float) -> bool:
+        """Whether a periodic status is due at ``t_ns``; if so, the next one is ``period_s`` later."""
+        if self._next_ns is not None and t_ns < self._next_ns:
+            return False
+        self._next_ns = t_ns + int(period_s * 1e9)
+        return True
 
 
 def message_type(key: str, schema: str) -> type[msgs.Msg] | None:

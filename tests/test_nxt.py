@@ -377,7 +377,7 @@ def test_emulator_closed_means_link_lost_and_a_safe_stop(make_emulator, make_lin
     try:
         ctx = Context("vehicle", rig_cfg, load_scenario("straight_reverse"), BusConfig(rig_id="nxttest"), "realtime", 0)
         svc = VehicleService(ctx, VehicleServiceConfig(backend="nxt", nxt=cfg), link, router)
-        assert svc.pub_truth is None and svc.pub_status is not None
+        assert svc.pub_truth is None and svc.status is not None
         svc.on_message(ctx.keys.command, REVERSE)
         assert not svc.stopped
         emu.wait_for(lambda s: s.v_mps == -0.2, 3)

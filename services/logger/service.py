@@ -47,7 +47,8 @@ import zenoh
 
 from rigcore import msgs
 from rigcore.bus import (
-    BusConfig, DecodeErrors, Publisher, bus_from, declare_alive, decode_payload, message_type, open_session,
+    BusConfig, DecodeErrors, StatusPublisher, bus_from, declare_alive, decode_payload, message_type,
+    open_session,
 )
 from rigcore.config import (
     DEFAULT_CONFIG,
@@ -322,19 +323,6 @@ def open_writer(cfg: LoggerConfig, started_ns: int) -> RunWriter:
     return writer
 
 
-class _Status:
-    """The logger's status publisher (``seq`` from 0)."""
-
-    def __init__(self, session: zenoh.Session, keys: Keys):
-        self._pub = Publisher(session, keys.status(SERVICE), msgs.ServiceStatus)
-        self._seq = 0
-
-    def put(self, state: str, counters: dict[str, float]) -> None:
-        self._pub.put(msgs.ServiceStatus(stamp_ns=time.time_ns(), seq=self._seq, service=SERVICE, state=state,
-                                         counters=counters))
-        self._seq += 1
-
-
 def run(cfg: LoggerConfig, stop_event: threading.Event) -> dict[str, float]:
     """Record until ``stop_event`` is set or a ``finish`` command arrives (which sets it).
 
@@ -347,7 +335,7 @@ def run(cfg: LoggerConfig, stop_event: threading.Event) -> dict[str, float]:
     try:
         writer = open_writer(cfg, time.time_ns())
         rec = Recorder(writer, keys, cfg.settings.flush_period_s, stop_event)
-        status = _Status(session, keys)
+        status = StatusPublisher(session, keys, SERVICE)
         thread = threading.Thread(target=rec.loop, name="logger-writer", daemon=True)
         thread.start()
         try:
@@ -381,7 +369,7 @@ def run(cfg: LoggerConfig, stop_event: threading.Event) -> dict[str, float]:
         session.close()
 
 
-def _status_loop(status: _Status, rec: Recorder, period_s: float, stop_event: threading.Event) -> None:
+def _status_loop(status: StatusPublisher, rec: Recorder, period_s: float, stop_event: threading.Event) -> None:
     """Publish ``recording`` every ``period_s`` on absolute deadlines until ``stop_event``."""
     next_t = time.monotonic()
     late = 0

@@ -26,7 +26,7 @@ from drivers.mocap import SOURCE_SYNTAX, MocapSource, ReplayMocap, SimMocap, par
 from rigcore.measurement import SimMocapConfig, validate_sim_mocap
 from drivers.qtm.source import QtmConfig, QualisysSource
 from rigcore import msgs
-from rigcore.bus import Publisher
+from rigcore.bus import Publisher, StatusPublisher
 from rigcore.config import ConfigError, convert
 from rigcore.model import veh_array
 from rigcore.service import Context, Inbox, StopFlag, TickDriver, announce, common_parser, open_service, service_main
@@ -93,10 +93,8 @@ class MocapService:
         self.scfg = scfg
         self.source = make_source(ctx, scfg)
         self.pub = Publisher(session, ctx.keys.mocap_frame, msgs.MocapFrame)
-        self.pub_status = Publisher(session, ctx.keys.status("mocap"), msgs.ServiceStatus)
+        self.status = StatusPublisher(session, ctx.keys, "mocap")
         self.seq = 0
-        self.status_seq = 0
-        self.next_status_ns = 0
         self.truth_key = ctx.keys.vehicle_truth
         self.last_truth_ns = -1
         # a source's receive thread and the tick thread both publish: one sequence, one order
@@ -126,16 +124,11 @@ class MocapService:
         return last
 
     def _maybe_status(self, t_ns: int) -> None:
-        if t_ns < self.next_status_ns:
+        if not self.status.due(t_ns, self.scfg.status_period_s):
             return
         health = self.source.health()
-        if health is None:
-            return
-        state, counters = health
-        self.pub_status.put(msgs.ServiceStatus(stamp_ns=t_ns, seq=self.status_seq, service="mocap", state=state,
-                                               counters=counters))
-        self.status_seq += 1
-        self.next_status_ns = t_ns + int(self.scfg.status_period_s * 1e9)
+        if health is not None:
+            self.status.put(*health, stamp_ns=t_ns)
 
 
 def run(ctx: Context, stop: StopFlag) -> None:

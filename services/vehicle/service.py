@@ -27,7 +27,7 @@ import msgspec
 from drivers.nxt.link import NxtLinkConfig, SerialLink
 from drivers.vehicle import VEHICLE_BACKENDS, SimVehicle, VehicleLink
 from rigcore import msgs
-from rigcore.bus import Publisher
+from rigcore.bus import Publisher, StatusPublisher
 from rigcore.config import ConfigError, convert
 from rigcore.model import veh_array
 from rigcore.service import Context, Inbox, StopFlag, TickDriver, announce, common_parser, open_service, service_main
@@ -73,9 +73,7 @@ class VehicleService:
         self.pub_tel = Publisher(session, k.vehicle_telemetry, msgs.VehicleTelemetry)
         # only a simulated plant has a truth; with a real link the brick emulator (if any) publishes it
         self.pub_truth = Publisher(session, k.vehicle_truth, msgs.PlantTruth) if link.truth() is not None else None
-        self.pub_status = Publisher(session, k.status("vehicle"), msgs.ServiceStatus) if link.counters() else None
-        self.status_seq = 0
-        self.next_status_ns = 0
+        self.status = StatusPublisher(session, k, "vehicle") if link.counters() else None
         self.seq = 0
         self.cmd_seq = -1
         self.cmd_tick = -1
@@ -142,13 +140,8 @@ class VehicleService:
             v_mps=r.v_mps, cmd_seq=self.cmd_seq, link_ok=r.link_ok, rtt_ms=r.rtt_ms, battery_mv=r.battery_mv,
             stopped=self.stopped, stop_reason=self.stop_reason,
         ))
-        if self.pub_status is not None and t_ns >= self.next_status_ns:
-            self.pub_status.put(msgs.ServiceStatus(
-                stamp_ns=t_ns, seq=self.status_seq, service="vehicle", state="link_ok" if r.link_ok else "link_lost",
-                counters=self.link.counters(),
-            ))
-            self.status_seq += 1
-            self.next_status_ns = t_ns + int(self.scfg.status_period_s * 1e9)
+        if self.status is not None and self.status.due(t_ns, self.scfg.status_period_s):
+            self.status.put("link_ok" if r.link_ok else "link_lost", self.link.counters(), stamp_ns=t_ns)
         p = self.link.truth()
         if p is not None and self.pub_truth is not None:
             self.pub_truth.put(msgs.PlantTruth(

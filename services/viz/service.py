@@ -46,9 +46,9 @@ import msgspec
 import rerun as rr
 import zenoh
 
-from rigcore import msgs
 from rigcore.bus import (
-    BusConfig, DecodeErrors, Publisher, bus_from, declare_alive, decode_payload, message_type, open_session, schema_of,
+    BusConfig, DecodeErrors, StatusPublisher, bus_from, declare_alive, decode_payload, message_type, open_session,
+    schema_of,
 )
 from rigcore.config import ConfigError, VehicleParams, convert, load_rig_config, parse_set, split_overrides
 from rigcore.rerun_map import (
@@ -257,15 +257,11 @@ def run(cfg: VizConfig, stop_event: threading.Event) -> VizStats:
     try:
         bridge.mapper.log_static_scene()
         session = open_session(cfg.bus)
-        status_pub = Publisher(session, status_key, msgs.ServiceStatus)
-        status_seq = 0
+        status = StatusPublisher(session, keys, SERVICE)
 
         def publish_status(state: str) -> None:
-            nonlocal status_seq
             bridge.stats.dropped = dropped[0]
-            status_pub.put(msgs.ServiceStatus(stamp_ns=time.time_ns(), seq=status_seq, service=SERVICE,
-                                              state=state, counters=bridge.stats.counters()))
-            status_seq += 1
+            status.put(state, bridge.stats.counters())
 
         sub = session.declare_subscriber(keys.all, on_sample)
         token = declare_alive(session, keys, SERVICE)
