@@ -547,6 +547,15 @@ class QtmEmulator:
     For synchronous code (tests, other threads) use :class:`EmulatorThread`.
     """
 
+    @property
+    def measuring(self) -> bool:
+        """QTM is capturing (a measurement runs); kept in :attr:`stats` so its readers see it too."""
+        return self.stats.measuring
+
+    @measuring.setter
+    def measuring(self, value: bool) -> None:
+        self.stats.measuring = value
+
     def __init__(self, cfg: QtmEmulatorConfig, feed: PoseFeed):
         self.cfg = cfg
         self.faults = cfg.faults
@@ -555,7 +564,6 @@ class QtmEmulator:
         self.clients: set[_Connection] = set()
         self.port = cfg.port
         self.capture_hz = cfg.capture_hz
-        self.measuring = False
         self.state_event = p.Event.CONNECTED
         self.latest: _Frame | None = None
         self.frame_number = 0
@@ -597,7 +605,6 @@ class QtmEmulator:
                 task.cancel()
         self._close_server()
         self.measuring = False
-        self.stats.measuring = False
         try:
             await asyncio.wait_for(self.no_clients.wait(), timeout_s)
         except asyncio.TimeoutError:
@@ -619,7 +626,6 @@ class QtmEmulator:
         self.latest = None
         self.epoch_ns = time.time_ns()
         self.measuring = True
-        self.stats.measuring = True
         self.changed()
 
     async def restart(self, down_s: float) -> None:
@@ -627,7 +633,6 @@ class QtmEmulator:
         then listening again with a new measurement (frame numbers from 1)."""
         self.broadcast(p.event_packet(p.Event.QTM_SHUTTING_DOWN))
         self.measuring = False
-        self.stats.measuring = False
         self._close_server()
         self.stats.restarts += 1
         self.changed()
@@ -639,7 +644,6 @@ class QtmEmulator:
     def stop_capture(self) -> None:
         """The measurement stops: Capture Stopped to every client, NoMoreData to the streaming ones."""
         self.measuring = False
-        self.stats.measuring = False
         self.stats.pauses += 1
         self.state_event = p.Event.CAPTURE_STOPPED
         self.broadcast(p.event_packet(p.Event.CAPTURE_STOPPED))
