@@ -294,13 +294,19 @@ def _int(x) -> int | None:
 
 # --- events -----------------------------------------------------------------------------------------
 
-def _transitions(values: np.ndarray) -> np.ndarray:
+def transitions(values: np.ndarray) -> np.ndarray:
     """Indices where a value differs from the previous one (0 included)."""
     if len(values) == 0:
         return np.zeros(0, np.int64)
     change = np.ones(len(values), dtype=bool)
     change[1:] = values[1:] != values[:-1]
     return np.flatnonzero(change)
+
+
+def _switches(flags: np.ndarray) -> np.ndarray:
+    """Indices where a boolean series switches, and its start if it starts on."""
+    t = transitions(flags)
+    return t[(t > 0) | flags[t]]
 
 
 def events(run: RunData) -> list[dict]:
@@ -334,16 +340,16 @@ def events(run: RunData) -> list[dict]:
             add(when(m.stamp_ns, log_ns), producer(topic), f"control {m.command}", m.reason)
     if st is not None and len(st):
         guard = st.cols["guard"]
-        for i in _transitions(guard):
+        for i in transitions(guard):
             if guard[i]:
                 add(st.t_s[i], "controller", "guard", f"{guard[i]} (mode {st.cols['mode'][i]})")
         if not has_mode_events:
             mode = st.cols["mode"]
-            for i in _transitions(mode):
+            for i in transitions(mode):
                 add(st.t_s[i], "controller", "mode", f"{mode[i - 1] if i else '-'} -> {mode[i]}")
     for topic, cmd in run.commands.items():
         stop = cmd.cols["mode"] == "stop"
-        for i in _transitions(stop):
+        for i in transitions(stop):
             if stop[i]:
                 add(cmd.t_s[i], producer(topic), "stop command", cmd.cols["reason"][i] or "no reason")
             elif i:
@@ -351,17 +357,13 @@ def events(run: RunData) -> list[dict]:
     tel = run.telemetry
     if tel is not None and len(tel):
         stopped = tel.cols["stopped"]
-        for i in _transitions(stopped):
-            if i == 0 and not stopped[i]:
-                continue
+        for i in _switches(stopped):
             add(tel.t_s[i], "vehicle", "stopped" if stopped[i] else "moving",
                 tel.cols["stop_reason"][i] if stopped[i] else "")
     mc = run.mocap
     if mc is not None and len(mc):
         lost = mc.cols["lost"]
-        for i in _transitions(lost):
-            if i == 0 and not lost[i]:
-                continue
+        for i in _switches(lost):
             add(mc.t_s[i], "mocap", "stream lost" if lost[i] else "stream back", "")
     rows.sort(key=lambda r: r["t_s"])
     return rows

@@ -20,7 +20,7 @@ from matplotlib.ticker import LogFormatter, NullFormatter
 
 from ..footprint import BODIES, footprints, obstacle_rect
 from ..metrics import at_steering_limit
-from .analysis import Curves
+from .analysis import Curves, transitions
 from .data import RunData
 
 BODY_COLOR = {"trailer": "tab:blue", "dolly": "tab:red", "truck": "tab:green"}
@@ -313,7 +313,7 @@ def _timeline(ax, run: RunData, events: list[dict]) -> None:
     st = run.state
     if st is not None and len(st):
         mode = st.cols["mode"]
-        change = np.flatnonzero(np.concatenate([[True], mode[1:] != mode[:-1]]))
+        change = transitions(mode)
         ends = np.append(st.t_s[change[1:]], st.t_s[-1])
         for i, j in enumerate(change):
             m = mode[j]
