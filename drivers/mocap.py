@@ -17,8 +17,8 @@ import numpy as np
 
 from rigcore import msgs
 from rigcore.config import ConfigError
-from rigcore.measurement import BODY_ORDER, MocapNoise, SimMocapConfig
-from rigcore.model import body_poses
+from rigcore.measurement import MocapNoise, SimMocapConfig
+from rigcore.model import BODIES, poses_of_bodies
 
 
 FrameSink = Callable[[msgs.MocapFrame], None]
@@ -92,11 +92,9 @@ class SimMocap(_TickDriven):
         dropped, offsets = self.noise.draw()
         if dropped:
             return None
-        x3, y3, th3 = tr.x3_m, tr.y3_m, tr.theta3_rad
-        x2, y2, th2, _, _, x1, y1, th1 = body_poses(x3, y3, th3, tr.beta3_rad, tr.beta2_rad, self.veh[1], self.veh[2], self.veh[3])
-        poses = {"trailer": (x3, y3, th3), "dolly": (x2, y2, th2), "truck": (x1, y1, th1)}
+        poses = poses_of_bodies(tr.x3_m, tr.y3_m, tr.theta3_rad, tr.beta3_rad, tr.beta2_rad, self.veh)
         bodies = []
-        for i, name in enumerate(BODY_ORDER):
+        for i, name in enumerate(BODIES):
             x, y, th = (a + d for a, d in zip(poses[name], offsets[i]))
             bodies.append(msgs.BodyPose(name=name, tracked=True, x_m=float(x), y_m=float(y), theta_rad=float(th)))
         return msgs.MocapFrame(

@@ -14,7 +14,6 @@ from numba import njit
 from .config import VehicleParams
 from .model import body_poses_batch, veh_array
 
-BODIES = ("trailer", "dolly", "truck")
 
 
 def _rects(cx, cy, th, back, front, half_w) -> np.ndarray:

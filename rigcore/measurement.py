@@ -1,7 +1,7 @@
 """The simulated mocap's non-idealities, shared by the mocap service and ``rig sim``.
 
 One seeded generator, drawn in a fixed order per frame: the dropout draw (when dropouts are on),
-then ``(x, y, theta)`` normals for each body in :data:`BODY_ORDER` (when noise is on). The mocap
+then ``(x, y, theta)`` normals for each body in :data:`BODIES` (when noise is on). The mocap
 service adds the draws to the plant truth it publishes; ``rig sim`` adds the trailer's draws to the
 state its controller measures, so a lockstep run and ``rig sim`` of the same scenario and seed see
 the same numbers and give the same trajectory.
@@ -15,8 +15,8 @@ import msgspec
 import numpy as np
 
 from .config import ConfigError, RigConfig, convert
+from .model import BODIES
 
-BODY_ORDER = ("trailer", "dolly", "truck")
 
 
 class SimMocapConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
@@ -67,13 +67,13 @@ class MocapNoise:
         self.rng = np.random.default_rng(seed)
 
     def draw(self) -> tuple[bool, np.ndarray]:
-        """``(dropped, offsets)``: offsets (3 bodies x [dx_m, dy_m, dtheta_rad]) in :data:`BODY_ORDER`."""
+        """``(dropped, offsets)``: offsets (3 bodies x [dx_m, dy_m, dtheta_rad]) in :data:`BODIES`."""
         c = self.cfg
         if c.dropout_prob > 0.0 and self.rng.random() < c.dropout_prob:
-            return True, np.zeros((len(BODY_ORDER), 3))
-        out = np.zeros((len(BODY_ORDER), 3))
+            return True, np.zeros((len(BODIES), 3))
+        out = np.zeros((len(BODIES), 3))
         if c.noisy:
-            for i in range(len(BODY_ORDER)):
+            for i in range(len(BODIES)):
                 nx, ny, nt = self.rng.normal(size=3)
                 out[i] = (c.noise_pos_m * nx, c.noise_pos_m * ny, c.noise_theta_rad * nt)
         return False, out

@@ -17,8 +17,8 @@ import math
 import numpy as np
 
 from .config import VehicleParams
-from .footprint import BODIES, clearance_lower_bound, footprints, obstacle_rect
-from .model import body_poses_batch, veh_array
+from .footprint import clearance_lower_bound, footprints, obstacle_rect
+from .model import BODIES, body_poses_batch, veh_array
 from .path import deviation_along, distance_to_segments, unique_segments
 from .scenario import Scenario
 

@@ -27,6 +27,9 @@ STATE_NAMES = ("x3_m", "y3_m", "theta3_rad", "beta3_rad", "beta2_rad")
 
 VEH_L1, VEH_L2, VEH_L3, VEH_M1, VEH_ALPHA_LIM = 0, 1, 2, 3, 4
 
+BODIES = ("trailer", "dolly", "truck")
+"""The vehicle's bodies, in the order every message, footprint and noise draw lists them."""
+
 
 def veh_array(v: VehicleParams) -> np.ndarray:
     """Pack the geometry for compiled code: ``[L1, L2, L3, M1, alpha_limit_rad]``."""
@@ -118,6 +121,12 @@ def body_poses(x3, y3, th3, b3, b2, L2, L3, M1):
     x1 = xh + M1 * math.cos(th1)
     y1 = yh + M1 * math.sin(th1)
     return x2, y2, th2, xh, yh, x1, y1, th1
+
+
+def poses_of_bodies(x3: float, y3: float, th3: float, b3: float, b2: float, veh: np.ndarray) -> dict:
+    """``{body: (x, y, theta)}`` of the trailer axle, dolly axle and truck rear axle from a state."""
+    x2, y2, th2, _, _, x1, y1, th1 = body_poses(x3, y3, th3, b3, b2, veh[1], veh[2], veh[3])
+    return {"trailer": (x3, y3, th3), "dolly": (x2, y2, th2), "truck": (x1, y1, th1)}
 
 
 @njit(cache=True)

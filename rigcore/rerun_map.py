@@ -83,8 +83,8 @@ import rerun.blueprint as rrb
 
 from . import msgs
 from .config import VehicleParams
-from .footprint import BODIES, footprints, obstacle_rect
-from .model import body_poses_batch, veh_array
+from .footprint import footprints, obstacle_rect
+from .model import BODIES, body_poses_batch, veh_array
 from .path import REVERSE, point_at
 from .scenario import Scenario
 

@@ -11,6 +11,7 @@ import threading
 from typing import Protocol
 
 from rigcore import msgs
+from rigcore.model import poses_of_bodies
 
 Poses = dict[str, tuple[float, float, float]]
 """Role -> (x [m], y [m], heading [rad]) in the world frame."""
@@ -35,13 +36,6 @@ class StaticFeed:
     def poses(self, t_s: float) -> Poses | None:
         with self._lock:
             return self._poses
-
-
-def _poses_from_state(x3: float, y3: float, th3: float, b3: float, b2: float, veh) -> Poses:
-    from rigcore.model import body_poses
-
-    x2, y2, th2, _, _, x1, y1, th1 = body_poses(x3, y3, th3, b3, b2, veh[1], veh[2], veh[3])
-    return {"trailer": (x3, y3, th3), "dolly": (x2, y2, th2), "truck": (x1, y1, th1)}
 
 
 class ScenarioFeed:
@@ -72,7 +66,7 @@ class ScenarioFeed:
         s = min(self.speed_mps * max(t_s, 0.0), float(self.cum_s[-1]))
         px, py, i = point_at(self.xy, self.cum_s, s)
         th3 = self.start[2] + self._segment_heading(int(i)) - self.phi0
-        return _poses_from_state(px + self.offset[0], py + self.offset[1], th3, self.start[3], self.start[4], self.veh)
+        return poses_of_bodies(px + self.offset[0], py + self.offset[1], th3, self.start[3], self.start[4], self.veh)
 
 
 class TruthFeed:
@@ -97,7 +91,7 @@ class TruthFeed:
             tr = self._latest
         if tr is None:
             return None
-        return _poses_from_state(tr.x3_m, tr.y3_m, tr.theta3_rad, tr.beta3_rad, tr.beta2_rad, self.veh)
+        return poses_of_bodies(tr.x3_m, tr.y3_m, tr.theta3_rad, tr.beta3_rad, tr.beta2_rad, self.veh)
 
     def close(self) -> None:
         self._sub.close()

@@ -50,14 +50,15 @@ from qtm_rt.protocol import QRTCommandException
 
 from drivers.mocap import FrameSink
 from rigcore import msgs
+from rigcore.model import BODIES
 
 from .clock import SourceClock
 from .protocol import COMPONENT_NAMES, has_residual, heading_from_euler_deg, heading_from_matrix, is_euler
 
 log = logging.getLogger(__name__)
 
-ROLES = ("trailer", "dolly", "truck")
-"""Body roles of a MocapFrame, in the order they are published."""
+ROLES = BODIES
+"""Body roles of a MocapFrame, in the order they are published (the vehicle's bodies)."""
 
 ComponentName = Literal["6d", "6dres", "6deuler", "6deulerres"]
 _RATE = re.compile(r"^(allframes|frequency:(\d+)|frequencydivisor:(\d+))$")

@@ -22,10 +22,11 @@ import msgspec
 import numpy as np
 
 from ..config import ConfigError, RigConfig, convert
-from ..footprint import BODIES, footprints, obstacle_rect, rects_overlap
+from ..footprint import footprints, obstacle_rect, rects_overlap
 from ..gains import GainSchedule, load_schedule
 from ..lab import LabEffects
 from ..metrics import at_steering_limit, body_paths, summarise, trailer_error_m
+from ..model import BODIES
 from ..runner import prepare, run_prepared
 from ..scenario import Scenario, validate_scenario
 from ..sim import REC_COLUMNS

@@ -18,8 +18,9 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
 from matplotlib.ticker import LogFormatter, NullFormatter
 
-from ..footprint import BODIES, footprints, obstacle_rect
+from ..footprint import footprints, obstacle_rect
 from ..metrics import at_steering_limit
+from ..model import BODIES
 from .analysis import Curves, transitions
 from .data import RunData
 
