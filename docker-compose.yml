@@ -36,7 +36,7 @@ services:
 
   viz:
     <<: *service
-    command: ["python", "-m", "services.viz", "--scenario", "park_between_trailers", "--clock", "realtime",
+    command: ["python", "-m", "services.viz", "--scenario", "park_between_trailers",
               "--connect", "tcp/router:7447", "--rrd", "/rig/runs/compose/run.rrd", "--no-serve"]
     profiles: [sim, lab]
 

@@ -233,8 +233,10 @@ def run(opts: RunOptions) -> tuple[int, Path | None]:
     status = "error"
     detail = ""
     try:
-        common = ["--scenario", str(sc_path), "--rig-id", rig_id, "--connect", endpoint, "--clock", clock,
-                  "--seed", str(seed)]
+        common = ["--scenario", str(sc_path), "--rig-id", rig_id, "--connect", endpoint]
+        # the clock and seed of the run: for the services that tick and the logger that records them
+        # (the viz draws what arrives under either clock)
+        run_args = ["--clock", clock, "--seed", str(seed)]
         if opts.config:
             common += ["--config", opts.config]
         for s in opts.overrides:
@@ -279,15 +281,12 @@ def run(opts: RunOptions) -> tuple[int, Path | None]:
             pub_ctl.put(msgs.RunControl(stamp_ns=rig_now_ns(), seq=ctl_seq[0], command=command, reason=reason))
             ctl_seq[0] += 1
 
-        # viz draws and does not tick: it takes no clock or seed
-        viz_common = [a for i, a in enumerate(common) if a not in ("--clock", "--seed")
-                      and (i == 0 or common[i - 1] not in ("--clock", "--seed"))]
         t_start = time.monotonic()
         if opts.progress:
             print(f"{sc.name}: starting {', '.join(opts.services)} ({clock} clock, mocap {opts.mocap}, "
                   f"vehicle {opts.vehicle}); router on {endpoint}; recording to {run_dir}", file=sys.stderr)
         for name in opts.services:
-            orch.start(name, (viz_common if name == "viz" else common) + extra[name], env)
+            orch.start(name, common + ([] if name == "viz" else run_args) + extra[name], env)
 
         # readiness: every token present; a process that exits first is an error with its log
         deadline = time.monotonic() + READY_TIMEOUT_S

@@ -480,7 +480,7 @@ def test_cli_defaults_and_choices():
     cfg = config_from_args(parse_args(["--rig-id", "x", "--no-serve", "--rrd", "a/b.rrd"]))
     assert cfg.output == "none" and cfg.scenario is None and cfg.rrd_path == Path("a/b.rrd")
     assert cfg.bus.connect == ["tcp/127.0.0.1:7447"] and cfg.bus.mode == "client" and cfg.rig_id == "x"
-    assert config_from_args(parse_args(["--clock", "realtime"])).output == "serve"
+    assert config_from_args(parse_args([])).output == "serve"
     cfg = config_from_args(parse_args(["--viewer", "--port", "9999", "--scenario", "straight_reverse"]))
     assert cfg.output == "viewer" and cfg.settings.grpc_port == 9999 and cfg.scenario.name == "straight_reverse"
     with pytest.raises(SystemExit):

@@ -315,9 +315,6 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--rig-id", help="key namespace (default: the rig config's [bus] rig_id)")
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="Zenoh router endpoint (default tcp/127.0.0.1:7447)")
-    ap.add_argument("--clock", choices=("lockstep", "realtime"),
-                    help="accepted for a uniform service command line; the viz follows the messages' stamps "
-                         "under either clock and never ticks")
     ap.add_argument("--rrd", type=Path, help="recording file, always written (default runs/<UTC time>_viz.rrd)")
     out = ap.add_mutually_exclusive_group()
     out.add_argument("--viewer", action="store_true", help="spawn a native Rerun viewer (bound to 127.0.0.1)")
