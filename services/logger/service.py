@@ -55,12 +55,13 @@ from rigcore.config import (
     REPO_ROOT,
     SECTIONS_OF_RIG_CONFIG,
     ConfigError,
-    RigConfig,
+    convert,
     load_rig_config,
     parse_set,
 )
 from rigcore.keys import Keys
 from rigcore.mcap_io import Compression, RunWriter
+from rigcore.scenario import resolve
 
 log = logging.getLogger("services.logger")
 
@@ -384,19 +385,6 @@ def _status_loop(status: StatusPublisher, rec: Recorder, period_s: float, stop_e
             return
 
 
-def _scenario_path(name_or_path: str) -> Path:
-    """A scenario file, or the name of one in ``scenarios/``."""
-    p = Path(name_or_path)
-    if p.exists() or p.suffix == ".toml":
-        if not p.is_file():
-            raise ConfigError(f"{p}: no such scenario file")
-        return p
-    cand = REPO_ROOT / "scenarios" / f"{name_or_path}.toml"
-    if not cand.is_file():
-        raise ConfigError(f"unknown scenario {name_or_path!r} (no {cand})")
-    return cand
-
-
 def _scenario_name(path: Path) -> str:
     try:
         raw = tomllib.loads(path.read_text())
@@ -406,16 +394,6 @@ def _scenario_name(path: Path) -> str:
     return name if isinstance(name, str) else path.stem
 
 
-def _settings(rig: RigConfig, source: str) -> LoggerSettings:
-    try:
-        return msgspec.convert(rig.services.get(SERVICE, {}), LoggerSettings, strict=True)
-    except msgspec.ValidationError as exc:
-        what, _, where = str(exc).rpartition(" - at `$.")
-        if what:
-            raise ConfigError(f"{source}: services.logger.{where.rstrip('`')}: {what}") from None
-        raise ConfigError(f"{source}: services.logger: {exc}") from None
-
-
 def config_from_args(args: argparse.Namespace) -> LoggerConfig:
     """Decode the CLI and the files it names; raises :class:`~rigcore.config.ConfigError` naming the field."""
     overrides = parse_set(args.set)
@@ -423,9 +401,9 @@ def config_from_args(args: argparse.Namespace) -> LoggerConfig:
     rig_over = {k: v for k, v in overrides.items() if k.split(".", 1)[0] in SECTIONS_OF_RIG_CONFIG}
     config_path = Path(args.config) if args.config else DEFAULT_CONFIG
     rig = load_rig_config(config_path, rig_over)
-    settings = _settings(rig, str(config_path))
+    settings = convert(rig.services.get(SERVICE, {}), LoggerSettings, f"{config_path}: services.logger")
     scenario_arg = args.scenario_file or args.scenario
-    scenario_file = _scenario_path(scenario_arg) if scenario_arg else None
+    scenario_file = resolve(scenario_arg) if scenario_arg else None
     attach_config = Path(args.config_file) if args.config_file else config_path
     if not attach_config.is_file():
         raise ConfigError(f"{attach_config}: no such config file")
