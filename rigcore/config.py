@@ -84,6 +84,11 @@ class SimConfig(_Strict, kw_only=True):
     plant_substeps: int = 10
     """RK4 steps of the plant per LQ tick (10 at 100 Hz -> 1 kHz)."""
 
+    @property
+    def period_ns(self) -> int:
+        """One inner-loop tick [ns]."""
+        return int(round(1e9 / self.lq_rate_hz))
+
 
 class BusSection(_Strict, kw_only=True):
     """``[bus]``: where the services find the Zenoh router (multi-machine: the router's address)."""

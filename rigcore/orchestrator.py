@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from . import msgs
-from .bus import Publisher, free_tcp_port, host_router, watch_alive
+from .bus import Publisher, free_tcp_port, host_router, loopback_endpoint, watch_alive
 from .config import REPO_ROOT, ConfigError, load_rig_config, load_rig_config_raw, parse_set, split_overrides
 from .keys import Keys
 from .scenario import SCENARIO_SECTIONS, load_scenario, resolve
@@ -219,8 +219,7 @@ def run(opts: RunOptions) -> tuple[int, Path | None]:
     shutil.copy(sc_path, run_dir / "scenario.toml")
     shutil.copy(cfg_path, run_dir / "rig_config.toml")
 
-    port = free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = loopback_endpoint(free_tcp_port())
     rig_id = f"run{os.getpid()}"
     keys = Keys(rig_id)
     router = host_router(endpoint)
@@ -306,7 +305,7 @@ def run(opts: RunOptions) -> tuple[int, Path | None]:
         if opts.progress:
             print(f"all services ready after {time.monotonic() - t_start:.1f} s; armed, running", file=sys.stderr)
 
-        period_ns = int(round(1e9 / cfg.sim.lq_rate_hz))
+        period_ns = cfg.sim.period_ns
         max_ticks = int(math.ceil(sc.timeout_s() * cfg.sim.lq_rate_hz))
         if clock != "lockstep":
             progress.t0_ns = rig_now_ns()

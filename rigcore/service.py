@@ -54,7 +54,7 @@ class Context:
 
     @property
     def period_ns(self) -> int:
-        return int(round(1e9 / self.cfg.sim.lq_rate_hz))
+        return self.cfg.sim.period_ns
 
 
 def common_parser(name: str, doc: str) -> argparse.ArgumentParser:
