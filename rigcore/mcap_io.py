@@ -208,24 +208,25 @@ class MessageStream:
         good = 0
         last_t: int | None = None
         error = ""
-        decoders: dict[int, type[msgs.Msg]] = {}
+        decoders: dict[int, tuple[type[msgs.Msg], str]] = {}
         size = self.path.stat().st_size
         with open(self.path, "rb") as f:
             reader = NonSeekingReader(_ExactReader(f))
             try:
                 for schema, channel, message in reader.iter_messages(topics=self.topics, log_time_order=False):
-                    cls = decoders.get(channel.id)
-                    if cls is None:
+                    known = decoders.get(channel.id)
+                    if known is None:
                         name = schema.name if schema is not None else ""
                         cls = msgs.BY_SCHEMA.get(name)
                         if cls is None:
                             raise ValueError(f"{self.path}: topic {channel.topic}: unknown schema {name!r}; "
                                              f"known: {', '.join(sorted(msgs.BY_SCHEMA))}")
-                        decoders[channel.id] = cls
+                        known = decoders[channel.id] = (cls, name)
+                    cls, name = known
                     good = f.tell()
                     count += 1
                     last_t = message.log_time
-                    yield Record(channel.topic, msgs.schema_name(cls), message.log_time, message.publish_time,
+                    yield Record(channel.topic, name, message.log_time, message.publish_time,
                                  msgs.decode(cls, message.data))
                 good = f.tell()
             except McapError as exc:

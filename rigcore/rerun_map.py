@@ -414,23 +414,18 @@ class RerunMapper:
         self.stats.messages += 1
         if isinstance(msg, _DATA_CLOCK_TYPES):
             self._on_data_clock(msg)
-        handled = False
         if isinstance(msg, msgs.PlantTruth):
             self._truth_seen = True
             if self._admit(key, "scene", msg.stamp_ns, self.scene_period_ns):
                 self._set_time(msg)
                 self._log_vehicle(msg.stamp_ns, np.array([msg.x3_m, msg.y3_m, msg.theta3_rad, msg.beta3_rad, msg.beta2_rad]))
-            handled = True
         elif isinstance(msg, msgs.MocapFrame):
             self._on_mocap(key, msg)
-            handled = True
         elif isinstance(msg, msgs.VehicleTelemetry):
             self._last_telemetry = msg
             self._on_telemetry_events(msg)
-            handled = True
         elif isinstance(msg, msgs.ControllerState):
             self._on_controller(key, msg)
-            handled = True
         elif isinstance(msg, msgs.VehicleCommand):
             # per key: the controller's commands and the orchestrator's estop are separate streams
             stop = msg.mode == "stop"
@@ -438,23 +433,20 @@ class RerunMapper:
                 self._command_stop[key] = stop
                 text = f"{key}: stop ({msg.reason or 'no reason'})" if stop else f"{key}: drive"
                 self._event(msg, text, rr.TextLogLevel.WARN if stop else rr.TextLogLevel.INFO)
-            handled = True
         elif isinstance(msg, msgs.RunEvent):
             detail = f": {msg.detail}" if msg.detail else ""
             self._event(msg, f"{msg.source}: {msg.kind}{detail}", rr.TextLogLevel.INFO)
-            handled = True
         elif isinstance(msg, msgs.RunControl):
             reason = f" ({msg.reason})" if msg.reason else ""
             level = rr.TextLogLevel.WARN if msg.command == "abort" else rr.TextLogLevel.INFO
             self._event(msg, f"run control: {msg.command}{reason}", level)
-            handled = True
+        else:
+            self.stats.ignored += 1
 
         extract = _SCALAR_EXTRACTORS.get(type(msg))
         if extract is not None and self._admit(key, "scalars", msg.stamp_ns, self.scalar_period_ns):
             for entity, value in extract(msg).items():
                 self._append(entity, msg, value)
-        if not handled:
-            self.stats.ignored += 1
 
     def _admit(self, key: str, purpose: str, stamp_ns: int, period_ns: int) -> bool:
         th = self._throttles.get((key, purpose))
