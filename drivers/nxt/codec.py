@@ -366,14 +366,19 @@ def reply(opcode: int, status: int, body: bytes = b"") -> bytes:
     return bytes((TelegramType.REPLY, opcode, status)) + body
 
 
-def message_read_reply(status: int, local_inbox: int, message: bytes | None) -> bytes:
-    """MessageRead reply: local inbox, size (incl. NUL; 0 when empty), the 59-byte field zero-padded."""
+def message_read_body(local_inbox: int, message: bytes | None) -> bytes:
+    """The body of a MessageRead reply after its status: local inbox, size (incl. NUL; 0 when there is
+    no message, as in every error reply), the 59-byte field zero-padded."""
     if message is None:
-        return reply(Opcode.MESSAGE_READ, status, bytes((local_inbox, 0)) + bytes(READ_FIELD))
+        return bytes((local_inbox, 0)) + bytes(READ_FIELD)
     if len(message) > MAX_MESSAGE:
         raise CodecError(f"MessageRead reply message: {len(message)} bytes, at most {MAX_MESSAGE}")
-    data = (message + b"\0").ljust(READ_FIELD, b"\0")
-    return reply(Opcode.MESSAGE_READ, status, bytes((local_inbox, len(message) + 1)) + data)
+    return bytes((local_inbox, len(message) + 1)) + (message + b"\0").ljust(READ_FIELD, b"\0")
+
+
+def message_read_reply(status: int, local_inbox: int, message: bytes | None) -> bytes:
+    """MessageRead reply telegram (:func:`message_read_body` after the status)."""
+    return reply(Opcode.MESSAGE_READ, status, message_read_body(local_inbox, message))
 
 
 @dataclass(frozen=True)

@@ -583,11 +583,7 @@ class BrickEmulator:
         if status == Status.NO_PROGRAM:
             self.stats.no_program += 1
         if cmd.reply_required:
-            if cmd.opcode == Opcode.MESSAGE_READ and not body:
-                local = cmd.body[1] if len(cmd.body) > 1 else 0
-                self._send(codec.message_read_reply(status, local, None), now)
-            else:
-                self._send(codec.reply(cmd.opcode, status, body), now)
+            self._send(codec.reply(cmd.opcode, status, body), now)
 
     def _execute(self, cmd: codec.Command, now: float) -> tuple[int, bytes]:
         if cmd.system:
@@ -611,20 +607,21 @@ class BrickEmulator:
             self._post(req.inbox, req.message)
             return Status.SUCCESS, b""
         if op == Opcode.MESSAGE_READ:
+            # every MessageRead reply has the full body; without a message its size is 0
+            empty = codec.message_read_body(cmd.body[1] if len(cmd.body) > 1 else 0, None)
             try:
                 req = codec.parse_message_read(cmd.body)
             except codec.CodecError:
                 self.stats.bad_requests += 1
-                return Status.ILLEGAL_SIZE, b""
+                return Status.ILLEGAL_SIZE, empty
             if req.remote_inbox >= codec.MAILBOXES:
-                return Status.ILLEGAL_MAILBOX, b""
+                return Status.ILLEGAL_MAILBOX, empty
             if self.program is None:
-                return Status.NO_PROGRAM, b""
+                return Status.NO_PROGRAM, empty
             q = self.mailboxes[req.remote_inbox]
             if not q:
-                return Status.EMPTY_MAILBOX, b""
-            msg = q.popleft() if req.remove else q[0]
-            return Status.SUCCESS, codec.message_read_reply(Status.SUCCESS, req.local_inbox, msg)[3:]
+                return Status.EMPTY_MAILBOX, empty
+            return Status.SUCCESS, codec.message_read_body(req.local_inbox, q.popleft() if req.remove else q[0])
         if op == Opcode.START_PROGRAM:
             try:
                 name = codec.parse_filename(cmd.body)
