@@ -47,6 +47,10 @@ from . import codec, contract
 from .codec import Opcode, Status
 
 
+_FRAMING_COUNTERS = ("frames", "garbage_bytes", "oversize", "invalid", "short_reads")
+"""The framing counters a link reports (:class:`~drivers.nxt.codec.DeframerStats`, kept across reconnects)."""
+
+
 class NxtLinkConfig(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """``[services.vehicle.nxt]`` of the rig config: the Bluetooth link to the brick."""
 
@@ -222,11 +226,11 @@ class SerialLink:
             out = {k: float(v) for k, v in self._counts.items()}
             totals = self._framing_totals
             d = self._deframer.stats
-            for name in ("frames", "garbage_bytes", "oversize", "invalid", "short_reads"):
+            for name in _FRAMING_COUNTERS:
                 out[f"framing_{name}"] = float(getattr(totals, name) + getattr(d, name))
             if self._rtt_ms:
                 out["rtt_last_ms"] = self._rtt_ms[-1]
-                out["rtt_mean_ms"] = sum(self._rtt_ms) / len(self._rtt_ms)
+                out["rtt_mean_ms"] = self._rtt_mean_ms()
                 out["rtt_max_ms"] = self._rtt_max_ms
                 out["rtt_min_ms"] = self._rtt_min_ms
             out["connected"] = float(self._connected)
@@ -315,7 +319,7 @@ class SerialLink:
             self._connected = False
             self._pending = None
             d = self._deframer.stats
-            for name in ("frames", "garbage_bytes", "oversize", "invalid", "short_reads"):
+            for name in _FRAMING_COUNTERS:
                 setattr(self._framing_totals, name, getattr(self._framing_totals, name) + getattr(d, name))
             self._deframer = codec.Deframer()
             if why != "closed":
@@ -352,11 +356,14 @@ class SerialLink:
                 return
         self._service_port()
 
+    def _rtt_mean_ms(self) -> float:
+        return sum(self._rtt_ms) / len(self._rtt_ms)
+
     def _fits(self, now: float) -> bool:
         """A request now would be answered, and the gap over, before the next set-point is due."""
         if self._requests_in_period == 0:
             return True
-        rtt_s = (sum(self._rtt_ms) / len(self._rtt_ms) if self._rtt_ms else self.cfg.reply_timeout_ms) / 1000.0
+        rtt_s = (self._rtt_mean_ms() if self._rtt_ms else self.cfg.reply_timeout_ms) / 1000.0
         return now + rtt_s + self.cfg.min_gap_ms / 1000.0 <= self._next["setpoint"]
 
     def _start_request(self, now: float, fits: bool) -> bool:
