@@ -29,6 +29,7 @@ from ..metrics import at_steering_limit, body_paths, summarise, trailer_error_m
 from ..model import BODIES
 from ..runner import prepare, run_prepared
 from ..scenario import Scenario, validate_scenario
+from ..series import every_nth, true_runs
 from ..sim import REC_COLUMNS
 
 SOURCE = "design"
@@ -170,21 +171,9 @@ def decode_design(raw: Any) -> Scenario:
     return sc
 
 
-def _decimated(n: int, every: int) -> np.ndarray:
-    """Indices ``0, every, 2 every, ...`` of ``n >= 1`` samples, and always the last one."""
-    idx = np.arange(0, n, max(1, every))
-    if idx[-1] != n - 1:
-        idx = np.append(idx, n - 1)
-    return idx
-
-
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """Maximal runs of True as inclusive ``(first, last)`` index pairs."""
-    if not mask.any():
-        return []
-    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
-    starts = np.flatnonzero(d == 1)
-    ends = np.flatnonzero(d == -1) - 1
+    starts, ends = true_runs(mask)
     return list(zip(starts.tolist(), ends.tolist()))
 
 
@@ -253,7 +242,7 @@ class DesignSimulator:
 
         nd = st.coord_decimals
         n = len(rec)
-        idx = _decimated(n, st.path_every)
+        idx = every_nth(n, st.path_every)
         paths = body_paths(states, veh)
         out_paths = {b: np.round(paths[b][idx], nd).tolist() for b in BODIES}
 
@@ -266,7 +255,7 @@ class DesignSimulator:
         at_limit = at_steering_limit(alpha, veh.alpha_limit_rad)
         dt = 1.0 / self.cfg.sim.lq_rate_hz
         limit_runs = _runs(at_limit)
-        sat_paths = [np.round(paths["truck"][_decimated(b - a + 1, st.path_every) + a], nd).tolist()
+        sat_paths = [np.round(paths["truck"][every_nth(b - a + 1, st.path_every) + a], nd).tolist()
                      for a, b in limit_runs]
 
         fp_idx = self._footprint_samples(paths["trailer"], summary)

@@ -21,6 +21,7 @@ from matplotlib.ticker import LogFormatter, NullFormatter
 from ..footprint import footprints, obstacle_rect
 from ..metrics import at_steering_limit
 from ..model import BODIES
+from ..series import every_nth, true_runs
 from .analysis import Curves, transitions
 from .data import RunData
 
@@ -60,9 +61,7 @@ def intervals(t: np.ndarray, on: np.ndarray, max_count: int) -> list[tuple[float
     """``(start, width)`` of the runs of ``on`` over time ``t`` [s]; the shortest gaps are merged beyond ``max_count``."""
     if not on.any():
         return []
-    edges = np.diff(np.concatenate([[0], on.astype(np.int8), [0]]))
-    starts = np.flatnonzero(edges == 1)
-    stops = np.flatnonzero(edges == -1) - 1
+    starts, stops = true_runs(on)
     t0, t1 = t[starts], t[np.minimum(stops + 1, len(t) - 1)]
     while len(t0) > max_count:
         # merge across the shortest gap until few enough remain (a drawing limit, not a measurement)
@@ -78,11 +77,7 @@ def _thin(xy: np.ndarray, max_points: int) -> np.ndarray:
     n = len(xy)
     if n <= max_points:
         return xy
-    k = math.ceil(n / max_points)
-    idx = np.arange(0, n, k)
-    if idx[-1] != n - 1:
-        idx = np.append(idx, n - 1)
-    return xy[idx]
+    return xy[every_nth(n, math.ceil(n / max_points))]
 
 
 def _obstacles(ax, sc) -> None:
