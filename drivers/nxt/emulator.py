@@ -285,6 +285,8 @@ class PtyTransport:
         self.slave_name = os.ttyname(self.slave)
         self.connects = 0
         """A pty has no connections: always 0 (see :class:`TcpTransport`)."""
+        self.refuse = False
+        """A pty cannot refuse a connection: set by a disconnect fault, without effect (see :class:`TcpTransport`)."""
         tmp = self.link_path.with_name(self.link_path.name + f".{os.getpid()}.tmp")
         os.symlink(self.slave_name, tmp)
         os.replace(tmp, self.link_path)
@@ -475,12 +477,14 @@ class BrickEmulator:
         self.last_rx_s = -math.inf
         self._incoming: collections.deque = collections.deque()
         self._outgoing: collections.deque = collections.deque()
-        self._reset_done = False
-        self._disconnect_done = False
         self._cond = threading.Condition()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
-        self._injected: list[tuple[str, float]] = []
+        # the faults still to happen: the configured ones at their times, and those injected (now)
+        self._pending: list[tuple[float, str, float]] = sorted(
+            (at, fault, dur) for at, fault, dur in ((self.f.reset_at_s, "reset", self.f.reset_duration_s),
+                                                     (self.f.disconnect_at_s, "disconnect", self.f.disconnect_duration_s))
+            if at is not None)
         self._connects_seen = 0
         # load the compiled functions now: a first call inside the loop would stall the radio for ~0.3 s
         propagate(np.zeros(5), 0.0, 0.0, 0.0, 1, veh)
@@ -651,7 +655,7 @@ class BrickEmulator:
         if fault not in ("reset", "disconnect"):
             raise ValueError(f"fault {fault!r}: unknown; valid: reset, disconnect")
         with self._cond:
-            self._injected.append((fault, duration_s))
+            self._pending.insert(0, (-math.inf, fault, duration_s))
 
     def _reset(self, now: float, duration_s: float) -> None:
         self.stats.resets += 1
@@ -670,20 +674,12 @@ class BrickEmulator:
         self.transport.drop_client()
 
     def _faults(self, now: float) -> None:
-        f = self.f
-        if f.reset_at_s is not None and not self._reset_done and now >= f.reset_at_s:
-            self._reset_done = True
-            self._reset(now, f.reset_duration_s)
-        if f.disconnect_at_s is not None and not self._disconnect_done and now >= f.disconnect_at_s:
-            self._disconnect_done = True
-            self._disconnect(now, f.disconnect_duration_s)
-        for fault, duration_s in self._injected:
+        while self._pending and now >= self._pending[0][0]:
+            _, fault, duration_s = self._pending.pop(0)
             (self._reset if fault == "reset" else self._disconnect)(now, duration_s)
-        self._injected.clear()
         if self.firmware == "rebooting" and now >= self.reboot_until:
             self.firmware = "no_program"
-        if isinstance(self.transport, TcpTransport):
-            self.transport.refuse = now < self.disconnected_until
+        self.transport.refuse = now < self.disconnected_until
 
     # -- the 100 Hz tick ----------------------------------------------------------------------------
     def _measure(self, true_rad: float) -> float:
