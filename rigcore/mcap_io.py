@@ -37,7 +37,8 @@ from typing import IO, Iterable, Iterator, Literal, Mapping, NamedTuple
 import msgspec
 from mcap.exceptions import EndOfFile, McapError
 from mcap.reader import SeekingReader
-from mcap.records import Attachment, Channel, Chunk, Message, Metadata, Schema
+from mcap.data_stream import RecordBuilder
+from mcap.records import Attachment, Channel, Chunk, ChunkIndex, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, IndexType, Writer
 
@@ -55,6 +56,52 @@ LIBRARY = "trailer-rig"
 
 Compression = Literal["zstd", "lz4", "none"]
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+
+
+class _RawRecord(NamedTuple):
+    """A record already encoded: what :class:`PackedChunkIndexes` hands back to the writer's ``finish``."""
+
+    data: bytes
+
+    def write(self, builder: RecordBuilder) -> None:
+        builder.write(self.data)
+
+
+class PackedChunkIndexes:
+    """The writer's list of chunk indexes, kept as their encoded records in one buffer.
+
+    mcap's ``Writer`` keeps a :class:`ChunkIndex` object per chunk until ``finish`` (an object, its
+    ``__dict__``, nine ints and a dict: about 500 bytes). The logger closes a chunk every flush, four a
+    second, so that was 7 MB an hour of the rig. Encoded, a chunk index is 74 bytes (no message
+    indexes), and ``finish`` writes the same bytes as before. Only ``append`` and iteration are used
+    by the writer (mcap pinned in pyproject.toml; ``tests/test_logger.py`` checks both files equal).
+    """
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self._count = 0
+
+    def append(self, index: ChunkIndex) -> None:
+        builder = RecordBuilder()
+        index.write(builder)
+        self._buf += builder.end()
+        self._count += 1
+
+    def __len__(self) -> int:
+        return self._count
+
+    def __iter__(self) -> Iterator[_RawRecord]:
+        # each record is its opcode (1 byte), its length (u64) and that many bytes
+        start = 0
+        while start < len(self._buf):
+            end = start + 9 + int.from_bytes(self._buf[start + 1:start + 9], "little")
+            yield _RawRecord(bytes(self._buf[start:end]))
+            start = end
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held for the indexes."""
+        return len(self._buf)
 
 
 class RunWriter:
@@ -82,6 +129,9 @@ class RunWriter:
         # messages through the chunk indexes alone
         self._writer = Writer(self._stream, chunk_size=chunk_size_bytes, compression=_COMPRESSION[compression],
                               index_types=IndexType.ALL & ~IndexType.MESSAGE)
+        self.chunk_indexes = PackedChunkIndexes()
+        """The chunk indexes so far, packed (the writer's own list would grow 500 bytes a chunk)."""
+        self._writer._Writer__chunk_indices = self.chunk_indexes
         self._writer.start(profile=profile, library=LIBRARY)
         self._schema_ids: dict[type[msgs.Msg], int] = {}
         self._channel_ids: dict[str, int] = {}

@@ -451,3 +451,51 @@ def test_a_read_only_directory_is_one_line_before_anything_is_recorded(endpoint,
         assert code == 2
         assert capsys.readouterr().err.strip().splitlines() == [f"logger: error: {out}: Read-only file system"]
         assert not out.exists()
+
+
+def _write_chunked(out, writer_cls, chunks: int) -> None:
+    """``chunks`` flushes of three messages each, on two channels, with RunWriter's options."""
+    w = writer_cls(out)
+    for i in range(chunks):
+        for k in range(3):
+            msg = msgs.ServiceStatus(stamp_ns=(3 * i + k) * 1_000_000, seq=3 * i + k, service="logger",
+                                     state="running")
+            w.write_message(f"rig/t/{'a' if k else 'b'}/status", msg, log_time_ns=(3 * i + k) * 1_000)
+        w.flush()
+    w.finish()
+
+
+def test_packed_chunk_indexes_write_the_same_file_and_stay_small(tmp_path):
+    """The packed index list is byte for byte what mcap's own list writes, and a long run's index
+    costs tens of bytes a chunk, not the ~500 of mcap's objects (7 MB an hour at four flushes a second)."""
+    import tracemalloc
+
+    class UnpackedWriter(mcap_io.RunWriter):
+        def __init__(self, out):
+            super().__init__(out)
+            self._writer._Writer__chunk_indices = []
+
+    _write_chunked(tmp_path / "packed.mcap", mcap_io.RunWriter, 200)
+    _write_chunked(tmp_path / "unpacked.mcap", UnpackedWriter, 200)
+    assert (tmp_path / "packed.mcap").read_bytes() == (tmp_path / "unpacked.mcap").read_bytes()
+    stream = mcap_io.read_messages(tmp_path / "packed.mcap")
+    assert sum(1 for _ in stream) == 600 and stream.end.complete
+
+    def index_growth(writer_cls, chunks):
+        w = writer_cls(tmp_path / f"{writer_cls.__name__}.mcap")
+        msg = msgs.ServiceStatus(stamp_ns=1, seq=1, service="logger", state="running")
+        w.write_message("rig/t/a/status", msg, 1)
+        w.flush()
+        tracemalloc.start()
+        before = tracemalloc.get_traced_memory()[0]
+        for i in range(chunks):
+            w.write_message("rig/t/a/status", msg, i + 2)
+            w.flush()
+        grown = tracemalloc.get_traced_memory()[0] - before
+        tracemalloc.stop()
+        w.finish()
+        return grown / chunks
+
+    packed, unpacked = index_growth(mcap_io.RunWriter, 2000), index_growth(UnpackedWriter, 2000)
+    assert packed < 120, packed
+    assert unpacked > 3 * packed, (packed, unpacked)

@@ -629,6 +629,8 @@ def test_cli_defaults_and_choices():
     (["--set", "services.viz.scene_rate_hz=0"], "scene_rate_hz"),
     (["--set", "services.viz.no_such_key=1"], "no_such_key"),
     (["--set", "services.viz.grpc_port=70000"], "grpc_port"),
+    (["--set", "services.viz.grpc_memory_mib=0"], "grpc_memory_mib"),
+    (["--set", "services.viz.grpc_memory_mib=4096"], "grpc_memory_mib"),
     (["--connect", "tcp/0.0.0.0"], "connect"),
     (["--rig-id", "a/b"], "rig_id"),
     (["--set", "controller.kp=1"], "no --scenario"),

@@ -23,7 +23,8 @@ Memory stays flat however long the run (``python -m bench.viz_bench``): the ``.r
 Rerun's footer, a manifest of every chunk that the file sink would keep in memory until the end (about
 20 MB a minute at the rig's rates); the file is a valid recording that viewers and ``RrdReader.stream()``
 read front to back (``rerun rrd optimize`` adds the footer). The gRPC server keeps at most
-:data:`GRPC_SERVER_MEMORY` of the stream for viewers that connect late (the static scene always).
+``grpc_memory_mib`` of the stream (8 MiB, about the last half minute) for viewers that connect late,
+the static scene always.
 
 Failure behaviour: Zenoh's callback thread only queues the raw sample (it never blocks, so the viz
 never back-pressures a publisher); decoding and all Rerun work happen on the service's own thread. A
@@ -75,9 +76,6 @@ from rigcore.service import StopFlag, bound_bus, check_run_id, exit_orphaned
 from .settings import VizSettings
 
 SERVICE = "viz"
-GRPC_SERVER_MEMORY = "32MiB"
-"""What the gRPC server buffers for a viewer that connects late: about the last two minutes at the
-rig's rates, the static scene always (Rerun's default, 1 GiB, is an hour of growth)."""
 
 log = logging.getLogger("services.viz")
 
@@ -210,7 +208,7 @@ def _sinks(cfg: VizConfig, rrd: RrdFile) -> list:
     if cfg.output == "serve":
         if _port_free(host, port):
             # rr.serve_grpc() would bind 0.0.0.0; the sink takes the address
-            sinks.append(rr.GrpcServerSink(bind_ip=host, port=port, server_memory_limit=GRPC_SERVER_MEMORY))
+            sinks.append(rr.GrpcServerSink(bind_ip=host, port=port, server_memory_limit=f"{cfg.settings.grpc_memory_mib}MiB"))
             log.info("viz: serving the live view; watch with: rerun --connect %s", _grpc_url(host, port))
         elif _listens(host, port):
             # a viewer (or another run's viz) already serves there: the live view goes to it

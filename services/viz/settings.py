@@ -26,6 +26,11 @@ class VizSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fiel
     ``192.168.1.20``) to be watched from another; never a wildcard (every interface)."""
     grpc_port: Annotated[int, Range(1, 65535)] = 9876
     """Port of the gRPC server or of the spawned viewer."""
+    grpc_memory_mib: Annotated[int, Range(1, 1024)] = 8
+    """What the gRPC server keeps of the stream for a viewer that connects late [MiB]; the oldest goes
+    first, the static scene is always kept. The rig's stream is about 15 MB a minute (the .rrd's rate),
+    so 8 MiB is the last half minute; it is also how much the viz grows over a run (Rerun's default is
+    1 GiB, an hour of growth)."""
     flush_period_ms: Annotated[float, Range(1.0, 60_000.0)] = 100.0
     """Buffered scalars are sent at least this often [ms; wall clock]."""
     status_period_ms: Annotated[float, Range(10.0, 60_000.0)] = 1000.0
