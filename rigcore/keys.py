@@ -53,6 +53,15 @@ class Keys:
         return self._k("orchestrator", "estop")
 
     @property
+    def run_offer(self) -> str:
+        """The orchestrator's queryable: the :class:`~rigcore.msgs.RunOffer` of the run that is starting."""
+        return self._k("orchestrator", "offer")
+
+    def agent_alive(self, host: str) -> str:
+        """The token of the agent of ``host`` (:mod:`rigcore.agent`)."""
+        return f"{PREFIX}/{self.rig_id}/alive/agent/{host}"
+
+    @property
     def clock_tick(self) -> str:
         return self._k("clock", "tick")
 
@@ -98,6 +107,7 @@ SIGNAL_TYPES: dict[str, type[msgs.Msg]] = {
     "controller/state": msgs.ControllerState,
     "orchestrator/control": msgs.RunControl,
     "orchestrator/estop": msgs.VehicleCommand,
+    "orchestrator/offer": msgs.RunOffer,
     "clock/tick": msgs.ClockTick,
 }
 """Fixed signals; ``*/tick_done``, ``*/status`` and ``*/event`` carry TickDone, ServiceStatus, RunEvent."""

@@ -174,6 +174,29 @@ class RunControl(Msg, frozen=True, kw_only=True):
     """The run it belongs to: a service bound to a run ignores another run's control."""
 
 
+class OfferedProcess(msgspec.Struct, frozen=True, kw_only=True):
+    """One process a run wants started on another host (:class:`RunOffer`)."""
+
+    name: str
+    """``vehicle``, ``mocap`` or ``controller``."""
+    host: str
+    """The topology's host name of the agent that starts it."""
+    argv: list[str]
+    """Its arguments beyond the run's files and bus: ``--clock``, ``--seed``, ``--vehicle``, ``--set``..."""
+
+
+class RunOffer(Msg, frozen=True, kw_only=True):
+    """What an agent needs to start its processes for a run: the orchestrator's answer to a query of
+    ``orchestrator/offer`` while the run starts (:mod:`rigcore.agent`)."""
+
+    run_id: str
+    scenario_toml: str
+    """The run's scenario file, as the orchestrator checked it (its run directory's copy)."""
+    config_toml: str
+    """The run's rig config file, likewise."""
+    processes: list[OfferedProcess]
+
+
 class ClockTick(Msg, frozen=True, kw_only=True):
     """Lockstep clock: simulated time has advanced to ``stamp_ns``; tick ``tick`` may be processed."""
 
@@ -208,7 +231,7 @@ class ServiceStatus(Msg, frozen=True, kw_only=True):
 
 ALL_MESSAGES: tuple[type[Msg], ...] = (
     MocapFrame, VehicleCommand, VehicleTelemetry, PlantTruth, ControllerState, RunControl, ClockTick,
-    TickDone, RunEvent, ServiceStatus,
+    TickDone, RunEvent, ServiceStatus, RunOffer,
 )
 
 SCHEMA_VERSION = {cls: 1 for cls in ALL_MESSAGES}

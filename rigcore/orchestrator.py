@@ -28,18 +28,21 @@ import subprocess
 import sys
 import threading
 import time
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
 from . import msgs
-from .bus import BusConfig, Publisher, free_tcp_port, host_router, loopback_endpoint, open_session, watch_alive
+from .bus import BusConfig, Publisher, encoding_for, free_tcp_port, host_router, loopback_endpoint, open_session, watch_alive
 from .config import REPO_ROOT, ConfigError, load_rig_config, load_rig_config_raw, parse_set, split_overrides
 from .feasibility import check_before_run
 from .keys import Keys
 from .scenario import SCENARIO_SECTIONS, load_scenario, resolve
-from .service import CLOCK_MODES, STOP_SIGNALS, Inbox, now_run_dir
+from .service import CLOCK_MODES, STOP_SIGNALS, Inbox, now_run_dir, service_env
+from .topology import DEFAULT_TOPOLOGY, PROCESSES, Topology, load_topology
 
 LOCKSTEP_PARTICIPANTS = ("vehicle", "mocap", "controller")
 REALTIME_ONLY = {"mocap": ("qtm",), "vehicle": ("nxt",)}
@@ -57,8 +60,10 @@ class RunOptions:
     scenario: str
     clock: str | None = None
     """``lockstep`` or ``realtime``; None: lockstep, or realtime when a real protocol is chosen."""
-    mocap: str = "sim"
-    vehicle: str = "sim"
+    mocap: str | None = None
+    """``sim``, ``qtm`` or ``replay:FILE.mcap``; None: the topology's (by default ``sim``)."""
+    vehicle: str | None = None
+    """``sim`` or ``nxt``; None: the topology's (by default ``sim``)."""
     viewer: bool = False
     overrides: list[str] = field(default_factory=list)
     seed: int | None = None
@@ -73,6 +78,29 @@ class RunOptions:
     """Run a scenario whose feasibility analysis has errors (:mod:`rigcore.feasibility`)."""
     connect: str | None = None
     """A router to attach to (the lab's); None: the rig config's ``[bus]``, by default a router of its own."""
+    topology: str | None = None
+    """Where the processes run (:mod:`rigcore.topology`); None: ``rig_config/topology.toml``, all here."""
+
+
+@dataclass
+class RunPlan:
+    """A run, checked and set up, before any process starts: what :func:`_run_and_summarise` drives."""
+
+    opts: RunOptions
+    sc: object
+    cfg: object
+    topology: Topology
+    clock: str
+    seed: int
+    findings: list
+    run_dir: Path
+    run_id: str
+    summary_file: SummaryFile
+    sc_path: Path
+    cfg_path: Path
+    endpoint: str
+    attach: bool
+    keys: Keys
 
 
 def resolve_clock(opts: RunOptions) -> str:
@@ -289,9 +317,11 @@ def claim_rig(session, keys: Keys, run_id: str, endpoint: str):
     own = keys.orchestrator_alive(run_id)
     token = session.liveliness().declare_token(own)
     try:
+        # the agents of other hosts wait for runs: they hold nothing
+        agents = keys.agent_alive("")
         holders = sorted({str(r.ok.key_expr) for r in session.liveliness().get(keys.alive_all,
                                                                              timeout=RIG_CLAIM_TIMEOUT_S)
-                          if r.ok is not None} - {own})
+                          if r.ok is not None and not str(r.ok.key_expr).startswith(agents)} - {own})
     except Exception:
         token.undeclare()
         raise
@@ -319,20 +349,17 @@ def _check_copies(sc_path: Path, cfg_path: Path, sc, cfg, scen_over: dict, rig_o
                       "read): nothing was started; run again") from None
 
 
-def service_env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["OPENBLAS_NUM_THREADS"] = "1"
-    env["PYTHONUNBUFFERED"] = "1"
-    env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    return env
-
-
 def run(opts: RunOptions) -> tuple[int, Path | None]:
     """Run a scenario on the rig; returns ``(exit code, run directory)``."""
+    _, topology = load_topology(opts.topology or DEFAULT_TOPOLOGY)
+    # the topology's backends unless the command line names one
+    opts = dataclasses.replace(opts, vehicle=opts.vehicle or topology.backend("vehicle"),
+                               mocap=opts.mocap or topology.backend("mocap"))
     check_choices(opts)
     clock = resolve_clock(opts)
     rig_over, scen_over = split_overrides(parse_set(opts.overrides), SCENARIO_SECTIONS)
     cfg = load_rig_config(opts.config, rig_over)
+    check_topology(opts, topology, rig_over)
     # absolute: the services run in the checkout, not in the caller's directory
     sc_path = resolve(opts.scenario).resolve()
     sc = load_scenario(opts.scenario, scen_over)
@@ -369,18 +396,90 @@ def run(opts: RunOptions) -> tuple[int, Path | None]:
     # the services or a half-written MCAP behind; kept until the summary is written
     interrupted: list[str] = []
     restore = _install_interrupt(interrupted)
+    plan = RunPlan(opts=opts, sc=sc, cfg=cfg, topology=topology, clock=clock, seed=seed, findings=findings,
+                   run_dir=run_dir, run_id=run_id, summary_file=summary_file, sc_path=sc_path, cfg_path=cfg_path,
+                   endpoint=endpoint, attach=attach, keys=keys)
     try:
-        return _run_and_summarise(opts, sc, cfg, clock, seed, findings, run_dir, run_id, summary_file, sc_path,
-                                  cfg_path, endpoint, attach, keys, orch, interrupted)
+        return _run_and_summarise(plan, orch, interrupted)
     finally:
         restore()
 
 
-def _run_and_summarise(opts, sc, cfg, clock, seed, findings, run_dir, run_id, summary_file, sc_path, cfg_path,
-                       endpoint, attach, keys, orch, interrupted) -> tuple[int, Path | None]:
+def check_topology(opts: RunOptions, topology: Topology, rig_over: dict) -> None:
+    """What the topology asks of this run, before anything is created: each process's own settings
+    decode against the rig config, and the emulators (which run beside the orchestrator) serve only a
+    process on its host. ConfigError naming the process."""
+    for name in PROCESSES:
+        spec = topology.processes[name]
+        if spec.set:
+            try:
+                load_rig_config(opts.config, {**rig_over, **parse_set(spec.set)})
+            except ConfigError as exc:
+                raise ConfigError(f"topology: processes.{name}.set: {exc}") from None
+    emulated = {"vehicle": opts.vehicle == "nxt", "mocap": opts.mocap == "qtm"}
+    for name, on in emulated.items():
+        if on and not opts.lab and name in topology.remote():
+            raise ConfigError(f"topology: the {name} runs on host {topology.processes[name].host!r}, but its "
+                              "emulator runs beside the orchestrator: --lab for the real device there, or a "
+                              f"sim {name}")
+
+
+def offer_for(plan: RunPlan, remote_argv: dict[str, list[str]]) -> msgs.RunOffer:
+    """The :class:`~rigcore.msgs.RunOffer` of the run's processes on other hosts."""
+    return msgs.RunOffer(
+        stamp_ns=time.time_ns(), seq=0, run_id=plan.run_id,
+        scenario_toml=plan.sc_path.read_text(encoding="utf-8"), config_toml=plan.cfg_path.read_text(encoding="utf-8"),
+        processes=[msgs.OfferedProcess(name=n, host=plan.topology.processes[n].host, argv=argv)
+                   for n, argv in remote_argv.items()])
+
+
+AGENT_TIMEOUT_S = 2.0
+"""How long the orchestrator waits for the router's answer of the agents' tokens [s]."""
+
+
+def check_agents(session, plan: RunPlan, hosts: list[str]) -> None:
+    """Every host that runs a process of this run has its agent on the router, else ConfigError saying
+    how to start it: a missing agent is found at once, not after the readiness timeout."""
+    if not hosts:
+        return
+    found = {str(r.ok.key_expr).rsplit("/", 1)[-1]
+             for r in session.liveliness().get(plan.keys.agent_alive("*"), timeout=AGENT_TIMEOUT_S)
+             if r.ok is not None}
+    missing = [h for h in hosts if h not in found]
+    if missing:
+        raise ConfigError(f"no agent of host {', '.join(missing)} on the router at {plan.endpoint}: the topology runs "
+                          + "; ".join(f"{', '.join(plan.topology.on(h))} there" for h in missing)
+                          + f"; start `rig agent --host {missing[0]} --connect {plan.endpoint}` on that machine")
+
+
+def _wait_remote_gone(alive: set, lock: threading.Condition, names: list[str], timeout_s: float = 10.0) -> None:
+    """After ``finish``: the other hosts' processes stop (their agents end them) before this run's token
+    goes, so they stop as a run ends, not as orphans."""
+    deadline = time.monotonic() + timeout_s
+    with lock:
+        while alive & set(names) and time.monotonic() < deadline:
+            lock.wait(0.1)
+
+
+def _run_and_summarise(plan: RunPlan, orch: Orchestra, interrupted: list[str]) -> tuple[int, Path | None]:
     """:func:`run` from the router up: start, drive, stop, summarise. The interrupt handlers of
     ``interrupted`` stay installed throughout, so a second Ctrl-C cannot leave the summary unwritten."""
+    opts, sc, cfg, clock, seed, findings = plan.opts, plan.sc, plan.cfg, plan.clock, plan.seed, plan.findings
+    run_dir, run_id, summary_file, sc_path, cfg_path = plan.run_dir, plan.run_id, plan.summary_file, plan.sc_path, plan.cfg_path
+    endpoint, attach, keys = plan.endpoint, plan.attach, plan.keys
     rig_id = keys.rig_id
+    services = [n for n in PROCESSES if n in opts.services]
+    remote = [n for n in plan.topology.remote() if n in services]
+    local = [n for n in services if n not in remote]
+    offer_q = None
+    # what the agents of other hosts are told: nothing until the processes' arguments are known
+    offer: list[bytes | None] = [None]
+
+    def answer_offer(query) -> None:
+        if offer[0] is None:
+            query.reply_err(b"the run is starting; its offer follows on the same key")
+        else:
+            query.reply(keys.run_offer, offer[0], encoding=encoding_for(msgs.RunOffer))
     progress = Progress(opts.progress)
     status = "error"
     detail = ""
@@ -392,6 +491,8 @@ def _run_and_summarise(opts, sc, cfg, clock, seed, findings, run_dir, run_id, su
                   else host_router(endpoint, lease_ms=cfg.bus.lease_ms, security=cfg.bus.security))
         # before any service starts: a service bound to this run stops when this token goes
         orch_token = claim_rig(router, keys, run_id, endpoint)
+        # declared with the token: an agent that sees the token asks at once (and is told to wait)
+        offer_q = router.declare_queryable(keys.run_offer, answer_offer)
         common = ["--scenario", str(sc_path), "--rig-id", rig_id, "--connect", endpoint, "--run-id", run_id]
         # the clock and seed of the run: for the services that tick and the logger that records them
         # (the viz draws what arrives under either clock)
@@ -409,8 +510,11 @@ def _run_and_summarise(opts, sc, cfg, clock, seed, findings, run_dir, run_id, su
             "mocap": ["--mocap", opts.mocap],
             "controller": [],
         }
+        for name in services:
+            extra[name] += [x for item in plan.topology.processes[name].set for x in ("--set", item)]
         env = service_env()
         emulators = start_emulators(opts, orch, env, endpoint, rig_id, run_id, sc_path, cfg_path, seed, extra)
+        check_agents(router, plan, sorted({plan.topology.processes[n].host for n in remote}))
         alive: set[str] = set()
         lost: list[str] = []
         alive_lock = threading.Condition()
@@ -443,16 +547,24 @@ def _run_and_summarise(opts, sc, cfg, clock, seed, findings, run_dir, run_id, su
             ctl_seq[0] += 1
 
         t_start = time.monotonic()
-        progress.say(f"{sc.name}: starting {', '.join(opts.services)} ({clock} clock, mocap {opts.mocap}, "
-                     f"vehicle {opts.vehicle}); rig {rig_id} on {'the router at' if attach else 'its own router,'} "
-                     f"{endpoint}; recording to {run_dir}")
-        for name in opts.services:
+        where = "".join(f"; {', '.join(plan.topology.on(h))} on host {h}" for h in plan.topology.hosts()
+                        if h != plan.topology.orchestrator and set(plan.topology.on(h)) & set(remote))
+        progress.say(f"{sc.name}: starting {', '.join(services)} ({clock} clock, mocap {opts.mocap}, "
+                     f"vehicle {opts.vehicle}){where}; rig {rig_id} on "
+                     f"{'the router at' if attach else 'its own router,'} {endpoint}; recording to {run_dir}")
+        for name in local:
             orch.start(name, common + ([] if name == "viz" else run_args) + extra[name], env)
+        # the other hosts' processes: the arguments a local one gets beyond its files and bus, the run's
+        # --set included; put for the agents waiting, answered to those that ask later
+        offered = offer_for(plan, {n: run_args + extra[n] + [x for s in opts.overrides for x in ("--set", s)]
+                                   for n in remote})
+        offer[0] = msgs.encode(offered)
+        Publisher(router, keys.run_offer, msgs.RunOffer).put(offered)
 
         # readiness: every token present; a process that exits first is an error with its log
         deadline = time.monotonic() + READY_TIMEOUT_S
         with alive_lock:
-            while not set(opts.services) <= alive:
+            while not set(services) <= alive:
                 if interrupted:
                     raise ConfigError(f"{interrupted[0]} before the run started")
                 dead = orch.exited()
@@ -460,10 +572,14 @@ def _run_and_summarise(opts, sc, cfg, clock, seed, findings, run_dir, run_id, su
                     name, rc = next(iter(dead.items()))
                     raise ConfigError(f"service {name} exited with {rc} before it was ready:\n{orch.log_tail(name)}")
                 if time.monotonic() > deadline:
-                    missing = sorted(set(opts.services) - alive)
-                    raise ConfigError(f"services not ready after {READY_TIMEOUT_S:.0f} s: {', '.join(missing)}")
+                    missing = sorted(set(services) - alive)
+                    raise ConfigError(f"services not ready after {READY_TIMEOUT_S:.0f} s: {', '.join(missing)}"
+                                      + "".join(f" ({n}: see the log of the agent of host "
+                                                f"{plan.topology.processes[n].host})" for n in missing if n in remote))
                 alive_lock.wait(0.1)
             lost.clear()
+        # offered only while the run starts: an agent that restarts later starts nothing for it
+        offer[0] = msgs.encode(msgspec.structs.replace(offered, processes=[]))
         progress.say(f"all services ready after {time.monotonic() - t_start:.1f} s; armed, running")
 
         period_ns = cfg.sim.period_ns
@@ -544,6 +660,7 @@ def _run_and_summarise(opts, sc, cfg, clock, seed, findings, run_dir, run_id, su
         stopping.close()
         control("finish")
         _wait_logger_finished(inbox, orch)
+        _wait_remote_gone(alive, alive_lock, remote)
         live_sub.undeclare()
         inbox.close()
     except Exception as exc:
@@ -553,6 +670,8 @@ def _run_and_summarise(opts, sc, cfg, clock, seed, findings, run_dir, run_id, su
         status = "aborted" if interrupted else "error"
         detail = str(exc) if isinstance(exc, ConfigError) else f"{type(exc).__name__}: {exc}"
     finally:
+        if offer_q is not None:
+            offer_q.undeclare()
         orch.stop_all()
         if orch_token is not None:
             orch_token.undeclare()
@@ -574,6 +693,7 @@ def _run_and_summarise(opts, sc, cfg, clock, seed, findings, run_dir, run_id, su
                    "run_dir": str(run_dir)}
         _stderr(f"{sc.name}: {summary['error']}")
     summary["run_id"] = run_id
+    summary["hosts"] = {h: plan.topology.on(h) for h in plan.topology.hosts()}
     summary["feasibility"] = [f.as_dict() for f in findings]
     # run with --force past the analysis's errors: the verdict is of a path it said cannot be driven
     summary["forced"] = any(f.level == "error" for f in findings)

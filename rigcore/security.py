@@ -33,7 +33,8 @@ from .config import REPO_ROOT, BusSecurity, ConfigError
 
 log = logging.getLogger(__name__)
 
-ROLES = ("router", "orchestrator", "controller", "vehicle", "mocap", "logger", "viz", "nxt_emulator", "qtm_emulator")
+ROLES = ("router", "orchestrator", "controller", "vehicle", "mocap", "logger", "viz", "nxt_emulator", "qtm_emulator",
+         "agent")
 """Every process of the rig that joins the bus: one certificate, one user, one policy each."""
 
 ROLE = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
@@ -48,6 +49,7 @@ PUTS: dict[str, tuple[str, ...]] = {
     "viz": ("rig/*/viz/**",),
     "nxt_emulator": ("rig/*/vehicle/truth",),
     "qtm_emulator": (),
+    "agent": (),
 }
 """The keys each role may put (and delete) on the router; nobody else may. So only the controller's
 identity commands the vehicle (``controller/command``) and only the orchestrator's controls the run
@@ -57,6 +59,9 @@ plant and publishes its truth."""
 TOKENS: dict[str, tuple[str, ...]] = {role: (f"rig/*/alive/{role}",) for role in PUTS}
 """The liveliness token each role may declare (the orchestrator's carries its run id)."""
 TOKENS["orchestrator"] = ("rig/*/alive/orchestrator/**",)
+TOKENS["agent"] = ("rig/*/alive/agent/*",)
+QUERYABLES: dict[str, tuple[str, ...]] = {"orchestrator": ("rig/*/orchestrator/offer",)}
+"""What a role may answer queries on: the orchestrator offers its run to the agents of other hosts."""
 
 READ_KEYS = ("rig/**",)
 """What every known role may subscribe to, query, and receive."""
@@ -216,6 +221,10 @@ def access_control(sec: BusSecurity) -> dict[str, Any]:
             rules.append({"id": f"put-{role}", "permission": "allow", "flows": ["ingress"],
                           "messages": ["put", "delete"], "key_exprs": list(keys)})
             own.append(f"put-{role}")
+        if role in QUERYABLES:
+            rules.append({"id": f"answer-{role}", "permission": "allow", "flows": ["ingress"],
+                          "messages": ["declare_queryable", "reply"], "key_exprs": list(QUERYABLES[role])})
+            own.append(f"answer-{role}")
         policies.append({"id": role, "rules": ["read", "receive", *own], "subjects": [role]})
     return {"enabled": True, "default_permission": "deny", "rules": rules,
             "subjects": [subject(sec, role) for role in PUTS], "policies": policies}

@@ -38,7 +38,7 @@ import zenoh
 
 from . import msgs
 from .bus import BusConfig, DecodeErrors, Publisher, bus_from, declare_alive, decode_sample, open_session
-from .config import ConfigError, RigConfig, load_rig_config, parse_set, split_overrides
+from .config import REPO_ROOT, ConfigError, RigConfig, load_rig_config, parse_set, split_overrides
 from .keys import Keys, type_for_key
 from .scenario import SCENARIO_SECTIONS, Scenario, load_scenario
 
@@ -468,6 +468,15 @@ def open_service(ctx: Context) -> zenoh.Session:
 def announce(session: zenoh.Session, ctx: Context):
     """Declare the liveliness token: the service is fully wired."""
     return declare_alive(session, ctx.keys, ctx.name)
+
+
+def service_env() -> dict[str, str]:
+    """The environment of a service's process: the checkout importable, one BLAS thread, unbuffered."""
+    env = dict(os.environ)
+    env["OPENBLAS_NUM_THREADS"] = "1"
+    env["PYTHONUNBUFFERED"] = "1"
+    env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
 
 
 def now_run_dir(name: str, root: Path | None = None) -> Path:

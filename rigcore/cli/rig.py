@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import signal
 import sys
 import threading
@@ -323,13 +324,62 @@ def cmd_router(args) -> int:
     return 0
 
 
+def cmd_alive(args) -> int:
+    """Exit 0 when every named liveliness token of the rig is on the router (a container's healthcheck)."""
+    from ..bus import bus_from, open_session
+    from ..keys import Keys
+
+    cfg, _ = _load(args, False)
+    try:
+        bus = bus_from(cfg.bus, args.connect, args.rig_id, role="agent")
+    except ValueError as exc:
+        raise ConfigError(f"--rig-id/--connect/[bus]: {exc}") from None
+    for name in args.names:
+        if not re.fullmatch(r"[a-z][a-z0-9_-]{0,31}(/[a-z0-9][A-Za-z0-9_.:-]{0,79})?", name):
+            raise ConfigError(f"{name!r}: a token's name, e.g. controller or agent/vehicle")
+    keys = Keys(bus.rig_id)
+    session = open_session(bus)
+    try:
+        found = {str(r.ok.key_expr) for r in session.liveliness().get(keys.alive_all, timeout=args.timeout_s)
+                 if r.ok is not None}
+    finally:
+        session.close()
+    missing = [n for n in args.names if keys.alive(n) not in found]
+    if missing:
+        print(f"rig alive: not on the router: {', '.join(missing)}", file=sys.stderr)
+        return 1
+    print(f"rig alive: {', '.join(args.names)}")
+    return 0
+
+
+def cmd_compose(args) -> int:
+    """docker-compose.yml from a topology: printed, or compared with a file (``--check``)."""
+    from ..topology import compose_yaml, load_topology
+
+    path, topo = load_topology(args.topology)
+    text = compose_yaml(topo, path)
+    if args.check:
+        have = Path(args.check).read_text(encoding="utf-8")
+        if have != text:
+            print(f"rig compose: {args.check} is not what {path} gives; write it with "
+                  f"`rig compose --topology {path} > {args.check}`", file=sys.stderr)
+            return 1
+        print(f"rig compose: {args.check} is what {path} gives")
+        return 0
+    sys.stdout.write(text)
+    return 0
+
+
 def cmd_passthrough(args) -> int:
-    """Emulators live with their drivers; ``rig <verb>`` forwards its arguments to their ``main``."""
+    """Emulators live with their drivers, the agent in rigcore.agent; ``rig <verb>`` forwards its
+    arguments to their ``main``."""
     if args.verb == "qtm-emulator":
-        from drivers.qtm.emulator import main as emulator_main
+        from drivers.qtm.emulator import main as verb_main
+    elif args.verb == "agent":
+        from ..agent import main as verb_main
     else:
-        from drivers.nxt.emulator import main as emulator_main
-    return emulator_main(args.rest)
+        from drivers.nxt.emulator import main as verb_main
+    return verb_main(args.rest)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -389,8 +439,22 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
     t.add_argument("--duration", type=bounded(float, 0.0, 1e7), help="stop after this long [s]")
     t.set_defaults(fn=cmd_router)
+    a = sub.add_parser("alive", help="exit 0 when the named processes' liveliness tokens are on the router")
+    a.add_argument("names", nargs="+", help="token names: controller, agent/vehicle, ...")
+    a.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="the rig's router")
+    a.add_argument("--rig-id", help="the rig (default: the rig config's [bus] rig_id)")
+    a.add_argument("--config", help="rig config TOML of the bus (default rig_config/default.toml)")
+    a.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    a.add_argument("--timeout-s", type=bounded(float, 0.1, 60.0), default=2.0, help="wait for the router's answer [s]")
+    a.set_defaults(fn=cmd_alive)
+    m = sub.add_parser("compose", help="docker-compose.yml from a topology (rig_config/topology_compose.toml)")
+    m.add_argument("--topology", default=str(Path("rig_config") / "topology_compose.toml"), help="the topology file")
+    m.add_argument("--check", metavar="FILE", help="exit 1 when FILE is not what the topology gives")
+    m.set_defaults(fn=cmd_compose)
     add_passthrough(sub, (("qtm-emulator", "Qualisys RT protocol emulator on 127.0.0.1"),
-                       ("nxt-emulator", "LEGO NXT brick emulator on a pty or TCP port")), cmd_passthrough)
+                       ("nxt-emulator", "LEGO NXT brick emulator on a pty or TCP port"),
+                       ("agent", "start this host's processes of every run offered (rig agent --host NAME)")),
+                    cmd_passthrough)
     return ap
 
 

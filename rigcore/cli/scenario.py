@@ -62,7 +62,7 @@ def cmd_run(args) -> int:
     opts = RunOptions(
         scenario=args.target, clock=args.clock, mocap=args.mocap, vehicle=args.vehicle, viewer=args.viewer,
         overrides=args.set, seed=args.seed, config=args.config, progress=not args.quiet, lab=args.lab,
-        force=args.force, connect=args.connect,
+        force=args.force, connect=args.connect, topology=args.topology,
     )
     code, run_dir = run(opts)
     if run_dir is not None:
@@ -112,8 +112,11 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run a scenario on the rig (simulated vehicle by default)")
     r.add_argument("target", help="scenario name in scenarios/ or a TOML file")
     r.add_argument("--clock", help="lockstep (default) or realtime (the default with qtm or nxt)")
-    r.add_argument("--mocap", default="sim", help="sim (default), replay:FILE.mcap or qtm")
-    r.add_argument("--vehicle", default="sim", help="sim (default) or nxt")
+    r.add_argument("--mocap", help="sim, replay:FILE.mcap or qtm (default: the topology's, sim)")
+    r.add_argument("--vehicle", help="sim or nxt (default: the topology's, sim)")
+    r.add_argument("--topology", metavar="FILE",
+                   help="where the processes run (default rig_config/topology.toml: all on this machine); "
+                        "other hosts run `rig agent --host NAME`")
     r.add_argument("--lab", action="store_true",
                    help="qtm/nxt talk to the real devices of the rig config, not to their emulators")
     r.add_argument("--viewer", action="store_true", help="spawn a Rerun viewer")

@@ -1,0 +1,156 @@
+"""Topology files (rigcore/topology.py) and the agent's checks of an offer (rigcore/agent.py): what a wrong
+file or a hostile offer gets is one error naming the part. The runs themselves: tests/test_multihost.py."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+from rigcore import msgs
+from rigcore.agent import OfferRefused, check_offer, config_from_args, parser as agent_parser, prepare
+from rigcore.config import ConfigError, REPO_ROOT
+from rigcore.orchestrator import RunOptions, run
+from rigcore.topology import PROCESSES, load_topology
+
+GOOD = """version = 1
+orchestrator = "hub"
+[processes]
+logger = { host = "hub" }
+viz = { host = "hub" }
+controller = { host = "ctl" }
+vehicle = { host = "veh", backend = "sim" }
+mocap = { host = "veh" }
+"""
+
+
+def _write(tmp_path, text):
+    p = tmp_path / "topology.toml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("name", ["topology.toml", "topology_lab.toml", "topology_compose.toml"])
+def test_the_shipped_topologies_load(name):
+    path, topo = load_topology(REPO_ROOT / "rig_config" / name)
+    assert set(topo.processes) == set(PROCESSES) and topo.hosts()[0] == topo.orchestrator
+    assert set(topo.on(topo.orchestrator)) >= {"logger", "viz"}
+
+
+def test_a_topology_names_its_hosts_and_remote_processes(tmp_path):
+    _, topo = load_topology(_write(tmp_path, GOOD))
+    assert topo.hosts() == ["hub", "veh", "ctl"]
+    assert topo.remote() == ["vehicle", "mocap", "controller"] and topo.on("veh") == ["vehicle", "mocap"]
+
+
+@pytest.mark.parametrize("change, says", [
+    (('logger = { host = "hub" }', 'logger = { host = "ctl" }'), "processes.logger.host: 'ctl': the logger writes"),
+    (('viz = { host = "hub" }\n', ''), "missing viz"),
+    (('[processes]', '[processes]\nplanner = { host = "hub" }'), "unknown planner"),
+    (('controller = { host = "ctl" }', 'controller = { host = "Ctl Box" }'), "processes.controller.host"),
+    (('backend = "sim"', 'backend = "tcp"'), "processes.vehicle.backend: 'tcp'"),
+    (('mocap = { host = "veh" }', 'mocap = { host = "veh", backend = "replay" }'), "replay:FILE.mcap"),
+    (('controller = { host = "ctl" }', 'controller = { host = "ctl", backend = "sim" }'), "has no backends"),
+    (('mocap = { host = "veh" }', 'mocap = { host = "veh", set = ["services.vehicle.deadman_ms=5"] }'),
+     "services.mocap.KEY=VALUE"),
+    (('orchestrator = "hub"', 'orchestrator = "../x"'), "orchestrator: '../x'"),
+    (('version = 1', 'version = 2'), "version: 2"),
+    (('[processes]', 'hosts = 3\n[processes]'), "hosts"),
+])
+def test_a_wrong_topology_is_one_error_naming_the_field(tmp_path, change, says):
+    p = _write(tmp_path, GOOD.replace(*change))
+    with pytest.raises(ConfigError, match=None) as err:
+        load_topology(p)
+    assert str(p) in str(err.value) and says in str(err.value), str(err.value)
+
+
+def test_a_process_setting_that_the_config_refuses_stops_the_run_before_anything_starts(tmp_path):
+    p = _write(tmp_path, GOOD.replace('controller = { host = "ctl" }',
+                                      'controller = { host = "ctl", set = ["services.controller.stale_mocap_ms=nan"] }'))
+    with pytest.raises(ConfigError, match="processes.controller.set: .*stale_mocap_ms"):
+        run(RunOptions(scenario="straight_reverse", topology=str(p), runs_root=tmp_path / "runs", progress=False))
+    assert not (tmp_path / "runs").exists()
+
+
+def test_an_emulated_device_on_another_host_is_refused(tmp_path):
+    p = _write(tmp_path, GOOD)
+    with pytest.raises(ConfigError, match="the vehicle runs on host 'veh'.*--lab"):
+        run(RunOptions(scenario="straight_reverse", topology=str(p), vehicle="nxt", runs_root=tmp_path / "runs",
+                       progress=False))
+
+
+def test_a_host_without_an_agent_is_named_at_once(tmp_path, endpoint):
+    """No agent of ``ctl`` or ``veh`` on the router: the run stops before its services start, naming the
+    hosts and the command to start there (not after the 120 s readiness timeout)."""
+    import json
+    import time
+
+    p = _write(tmp_path, GOOD)
+    t0 = time.monotonic()
+    with pytest.raises(ConfigError, match=r"no agent of host ctl, veh on the router .*rig agent --host ctl"):
+        run(RunOptions(scenario="straight_reverse", topology=str(p), connect=endpoint, runs_root=tmp_path / "runs",
+                       progress=False))
+    assert time.monotonic() - t0 < 60
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "error" and "no agent of host" in summary["detail"]
+
+
+# -- the agent's checks ---------------------------------------------------------------------------------
+
+def _offer(**kw) -> msgs.RunOffer:
+    base = dict(stamp_ns=0, seq=0, run_id="r1", scenario_toml=(REPO_ROOT / "scenarios" / "straight_reverse.toml").read_text(),
+                config_toml=(REPO_ROOT / "rig_config" / "default.toml").read_text(),
+                processes=[msgs.OfferedProcess(name="controller", host="ctl", argv=["--clock", "lockstep"])])
+    base.update(kw)
+    return msgs.RunOffer(**base)
+
+
+def _proc(name="controller", host="ctl", argv=("--clock", "lockstep")):
+    return [msgs.OfferedProcess(name=name, host=host, argv=list(argv))]
+
+
+@pytest.mark.parametrize("offer, says", [
+    (_offer(run_id="r2"), "of run 'r2', not of 'r1'"),
+    (_offer(processes=_proc(name="logger")), "process 'logger': an agent starts only"),
+    (_offer(processes=_proc(argv=("--out", "/etc/passwd"))), "argument '--out'"),
+    (_offer(processes=_proc(argv=("--scenario", "/tmp/x.toml"))), "argument '--scenario'"),
+    (_offer(processes=_proc(argv=("--set",))), "option/value pairs"),
+    (_offer(processes=_proc(argv=("--set", "a=b\x00"))), "not a plain argument"),
+    (_offer(processes=_proc() + _proc()), "offered twice"),
+    (_offer(scenario_toml="x" * (16 * 2**20 + 1)), "over 16777216 bytes"),
+])
+def test_a_hostile_offer_is_refused_naming_the_part(offer, says):
+    with pytest.raises(OfferRefused, match=None) as err:
+        check_offer(offer, "r1", "ctl")
+    assert says in str(err.value), str(err.value)
+
+
+def test_an_offer_for_other_hosts_starts_nothing_here():
+    assert check_offer(_offer(), "r1", "veh") == []
+    assert [p.name for p in check_offer(_offer(), "r1", "ctl")] == ["controller"]
+
+
+def test_an_offer_whose_files_or_settings_do_not_decode_is_refused_before_anything_starts(tmp_path):
+    cfg = config_from_args(agent_parser().parse_args(["--host", "ctl", "--runs-root", str(tmp_path)]))
+    bad = _offer(config_toml="[vehicle\n")
+    with pytest.raises(ConfigError, match="the offer's rig_config.toml: not valid TOML"):
+        prepare(bad, check_offer(bad, "r1", "ctl"), cfg)
+    nan = _offer(processes=_proc(argv=("--set", "services.controller.stale_mocap_ms=nan")))
+    with pytest.raises(OfferRefused, match="process controller: .*stale_mocap_ms"):
+        prepare(nan, check_offer(nan, "r1", "ctl"), cfg)
+    run_dir = prepare(_offer(), check_offer(_offer(), "r1", "ctl"), cfg)
+    assert run_dir == tmp_path / "agent-ctl" / "r1" and (run_dir / "scenario.toml").is_file()
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--host", "Bad Host"], "--host 'Bad Host'"),
+    (["--host", "ctl", "--set", "vehicle.L1_m=2"], "an agent's setting is of one of its processes"),
+    (["--host", "ctl", "--set", "services.logger.flush_period_s=1"], "an agent's setting"),
+    (["--host", "ctl", "--set", "bus.security.tls=maybe"], "tls"),
+    (["--host", "ctl", "--connect", "tcp/127.0.0.1:99999"], "port out of range"),
+])
+def test_agent_arguments_are_checked_before_anything_runs(argv, says):
+    with pytest.raises(ConfigError, match=None) as err:
+        config_from_args(agent_parser().parse_args(argv))
+    assert says in str(err.value), str(err.value)
