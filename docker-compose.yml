@@ -1,18 +1,30 @@
-# Multi-machine / container topology: a Zenoh router plus one container per service, all from one
-# image. Profiles: `sim` (simulated vehicle and mocap) and `lab` (the real platform's link and
-# mocap ingest, which come with the drivers issue). The router's port is published on 127.0.0.1 only.
-# Lockstep needs the orchestrator's clock; containers run the realtime clock.
-#   docker-compose --profile sim up
+# Written by `rig compose --topology rig_config/topology_compose.toml` from that file: edit it, then
+#   rig compose --topology rig_config/topology_compose.toml > docker-compose.yml
+# (tests/test_compose.py checks this file is what it writes). A run of the rig in containers: the Zenoh
+# router, one agent per host of the topology (a run's processes start in them), and the run's
+# orchestrator as a one-shot `scenario run` with the logger and the viz (docs/architecture.md, "Topology").
+#   docker-compose --profile sim up --build --exit-code-from orchestrator    # RIG_SCENARIO=NAME for another
+#   RIG_NXT_DEVICE=/dev/rfcomm0 RIG_QTM_HOST=192.168.1.20 docker-compose --profile lab up --exit-code-from orchestrator-lab
+# Runs land in ./runs (owned by uid 1000, the image's user). The live view: rerun --connect
+# rerun+http://127.0.0.1:9876/proxy. The router listens on every address of its own container (the
+# others' are not known in advance) and is published on the host's loopback only; the compose network is
+# plain TCP: for a bus beyond one machine, secure it (rig_config/lab_secure.toml).
 version: "3.8"
 
-x-service: &service
+x-rig: &rig
   image: trailer-rig:latest
   build: .
-  depends_on: [router]
+  user: "1000:1000"
   environment:
     OPENBLAS_NUM_THREADS: "1"
   volumes:
     - ./runs:/rig/runs
+
+networks:
+  rig:
+    ipam:
+      config:
+        - subnet: 172.28.0.0/24
 
 services:
   router:
@@ -20,48 +32,113 @@ services:
     command: ["--no-multicast-scouting", "--listen", "tcp/0.0.0.0:7447"]
     ports:
       - "127.0.0.1:7447:7447"
+    networks: [rig]
+    restart: unless-stopped
     profiles: [sim, lab]
 
-  controller:
-    <<: *service
-    command: ["python", "-m", "services.controller", "--scenario", "park_between_trailers", "--clock", "realtime",
-              "--connect", "tcp/router:7447"]
-    profiles: [sim, lab]
-
-  logger:
-    <<: *service
-    command: ["python", "-m", "services.logger", "--scenario", "park_between_trailers", "--clock", "realtime",
-              "--connect", "tcp/router:7447", "--out", "/rig/runs/compose/run.mcap"]
-    profiles: [sim, lab]
-
-  viz:
-    <<: *service
-    command: ["python", "-m", "services.viz", "--scenario", "park_between_trailers",
-              "--connect", "tcp/router:7447", "--rrd", "/rig/runs/compose/run.rrd", "--no-serve"]
-    profiles: [sim, lab]
-
-  vehicle-sim:
-    <<: *service
-    command: ["python", "-m", "services.vehicle", "--scenario", "park_between_trailers", "--clock", "realtime",
-              "--connect", "tcp/router:7447", "--vehicle", "sim"]
+  agent-vehicle:
+    <<: *rig
+    command: ["rig", "agent", "--host", "vehicle", "--connect", "tcp/router:7447"]
+    depends_on: [router]
+    networks: [rig]
+    restart: unless-stopped
+    healthcheck:
+      test: ["CMD", "rig", "alive", "agent/vehicle", "--connect", "tcp/router:7447"]
+      interval: 5s
+      timeout: 5s
+      retries: 12
     profiles: [sim]
 
-  mocap-sim:
-    <<: *service
-    command: ["python", "-m", "services.mocap", "--scenario", "park_between_trailers", "--clock", "realtime",
-              "--connect", "tcp/router:7447", "--mocap", "sim"]
-    profiles: [sim]
-
-  vehicle-nxt:
-    <<: *service
-    command: ["python", "-m", "services.vehicle", "--scenario", "park_between_trailers", "--clock", "realtime",
-              "--connect", "tcp/router:7447", "--vehicle", "nxt"]
+  agent-vehicle-lab:
+    <<: *rig
+    command: ["rig", "agent", "--host", "vehicle", "--connect", "tcp/router:7447", "--set", "services.vehicle.nxt.port=/dev/rfcomm0"]
+    depends_on: [router]
+    networks: [rig]
+    restart: unless-stopped
+    healthcheck:
+      test: ["CMD", "rig", "alive", "agent/vehicle", "--connect", "tcp/router:7447"]
+      interval: 5s
+      timeout: 5s
+      retries: 12
     devices:
-      - "/dev/rfcomm0:/dev/rfcomm0"
+      - "${RIG_NXT_DEVICE:-/dev/rfcomm0}:/dev/rfcomm0"
     profiles: [lab]
 
-  mocap-qtm:
-    <<: *service
-    command: ["python", "-m", "services.mocap", "--scenario", "park_between_trailers", "--clock", "realtime",
-              "--connect", "tcp/router:7447", "--mocap", "qtm"]
+  agent-mocap:
+    <<: *rig
+    command: ["rig", "agent", "--host", "mocap", "--connect", "tcp/router:7447"]
+    depends_on: [router]
+    networks: [rig]
+    restart: unless-stopped
+    healthcheck:
+      test: ["CMD", "rig", "alive", "agent/mocap", "--connect", "tcp/router:7447"]
+      interval: 5s
+      timeout: 5s
+      retries: 12
+    profiles: [sim]
+
+  agent-mocap-lab:
+    <<: *rig
+    command: ["rig", "agent", "--host", "mocap", "--connect", "tcp/router:7447", "--set", "services.mocap.qtm.host=${RIG_QTM_HOST:-}"]
+    depends_on: [router]
+    networks: [rig]
+    restart: unless-stopped
+    healthcheck:
+      test: ["CMD", "rig", "alive", "agent/mocap", "--connect", "tcp/router:7447"]
+      interval: 5s
+      timeout: 5s
+      retries: 12
+    profiles: [lab]
+
+  agent-controller:
+    <<: *rig
+    command: ["rig", "agent", "--host", "controller", "--connect", "tcp/router:7447"]
+    depends_on: [router]
+    networks: [rig]
+    restart: unless-stopped
+    healthcheck:
+      test: ["CMD", "rig", "alive", "agent/controller", "--connect", "tcp/router:7447"]
+      interval: 5s
+      timeout: 5s
+      retries: 12
+    profiles: [sim, lab]
+
+  orchestrator:
+    <<: *rig
+    command: ["scenario", "run", "${RIG_SCENARIO:-park_between_trailers}", "--connect", "tcp/router:7447", "--topology", "rig_config/topology_compose.toml", "--quiet", "--set", "services.viz.grpc_host=172.28.0.10"]
+    depends_on:
+      router:
+        condition: service_started
+      agent-vehicle:
+        condition: service_healthy
+      agent-mocap:
+        condition: service_healthy
+      agent-controller:
+        condition: service_healthy
+    networks:
+      rig:
+        ipv4_address: 172.28.0.10
+    ports:
+      - "127.0.0.1:9876:9876"
+    restart: "no"
+    profiles: [sim]
+
+  orchestrator-lab:
+    <<: *rig
+    command: ["scenario", "run", "${RIG_SCENARIO:-park_between_trailers}", "--connect", "tcp/router:7447", "--topology", "rig_config/topology_compose.toml", "--quiet", "--set", "services.viz.grpc_host=172.28.0.10", "--lab", "--vehicle", "nxt", "--mocap", "qtm"]
+    depends_on:
+      router:
+        condition: service_started
+      agent-vehicle-lab:
+        condition: service_healthy
+      agent-mocap-lab:
+        condition: service_healthy
+      agent-controller:
+        condition: service_healthy
+    networks:
+      rig:
+        ipv4_address: 172.28.0.10
+    ports:
+      - "127.0.0.1:9876:9876"
+    restart: "no"
     profiles: [lab]

@@ -1,26 +1,75 @@
-"""docker-compose.yml is valid (offline check with Debian's docker-compose where it is installed)."""
+"""docker-compose.yml is written from rig_config/topology_compose.toml and is valid (offline check with
+Debian's docker-compose where it is installed); what it runs is the topology's (tests/test_multihost.py
+runs such a topology across network namespaces)."""
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 from pathlib import Path
 
 import pytest
 
+from rigcore.cli.rig import main as rig_main
+from rigcore.topology import compose_yaml, load_topology
+
 REPO = Path(__file__).resolve().parent.parent
+COMPOSE = REPO / "docker-compose.yml"
 
 
 @pytest.mark.skipif(shutil.which("docker-compose") is None,
                     reason="docker-compose not installed (.ci/run installs Debian's package; no Docker engine needed)")
 @pytest.mark.parametrize("profile", ["sim", "lab"])
 def test_compose_file_validates(profile):
-    out = subprocess.run(["docker-compose", "-f", str(REPO / "docker-compose.yml"), "--profile", profile, "config", "-q"],
+    out = subprocess.run(["docker-compose", "-f", str(COMPOSE), "--profile", profile, "config", "-q"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
 
 
-def test_compose_router_port_is_loopback_only():
-    text = (REPO / "docker-compose.yml").read_text()
-    published = [line.strip() for line in text.splitlines() if line.strip().startswith('- "') and ":7447" in line]
-    assert published and all(p.startswith('- "127.0.0.1:') for p in published)
+def test_the_committed_compose_file_is_what_the_topology_gives(capsys):
+    path, topo = load_topology(REPO / "rig_config" / "topology_compose.toml")
+    assert COMPOSE.read_text() == compose_yaml(topo, path)
+    assert rig_main(["compose", "--check", str(COMPOSE)]) == 0
+
+
+def test_a_compose_file_that_drifted_from_the_topology_is_found(tmp_path, capsys):
+    drifted = tmp_path / "docker-compose.yml"
+    drifted.write_text(COMPOSE.read_text().replace("agent-controller", "agent-ctl"))
+    assert rig_main(["compose", "--check", str(drifted)]) == 1
+    assert "rig compose --topology" in capsys.readouterr().err
+
+
+def _services(text: str) -> dict[str, str]:
+    """Each service's block of the compose file (two-space indented names under ``services:``)."""
+    body = text.split("\nservices:\n", 1)[1]
+    parts = re.split(r"^  ([a-z][a-z0-9-]*):\n", body, flags=re.M)
+    return dict(zip(parts[1::2], parts[2::2]))
+
+
+def test_every_host_of_the_topology_has_a_healthy_agent_before_the_orchestrator_starts():
+    text = COMPOSE.read_text()
+    services = _services(text)
+    _, topo = load_topology(REPO / "rig_config" / "topology_compose.toml")
+    others = [h for h in topo.hosts() if h != topo.orchestrator]
+    for profile, orch in (("sim", "orchestrator"), ("lab", "orchestrator-lab")):
+        in_profile = {n: b for n, b in services.items() if re.search(rf"profiles: \[.*\b{profile}\b", b)}
+        assert orch in in_profile and "router" in in_profile
+        for host in others:
+            agents = [n for n, b in in_profile.items() if f'"--host", "{host}"' in b]
+            assert len(agents) == 1, (profile, host, agents)
+            block = in_profile[agents[0]]
+            assert f'"rig", "alive", "agent/{host}"' in block and "restart: unless-stopped" in block
+            assert re.search(rf"{agents[0]}:\n\s+condition: service_healthy", in_profile[orch])
+        assert 'restart: "no"' in in_profile[orch]
+        assert "--topology\", \"rig_config/topology_compose.toml\"" in in_profile[orch]
+    # the lab's agents take the device and the QTM host from the environment
+    assert "${RIG_NXT_DEVICE:-/dev/rfcomm0}:/dev/rfcomm0" in services["agent-vehicle-lab"]
+    assert "${RIG_QTM_HOST:-}" in services["agent-mocap-lab"]
+
+
+def test_containers_run_as_a_user_and_publish_on_loopback_only():
+    text = COMPOSE.read_text()
+    assert 'user: "1000:1000"' in text and "USER rig" in (REPO / "Dockerfile").read_text()
+    published = [line.strip() for line in text.splitlines() if re.match(r'\s+- "[\d.]+:\d+:\d+"', line)]
+    assert published and all(p.startswith('- "127.0.0.1:') for p in published), published
