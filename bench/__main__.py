@@ -22,6 +22,7 @@ MODULES = (
     "designer_bench",  # path designer: simulate round trip, edit-to-redraw in the browser
     "report_bench",    # scenario report of a one-hour recording
     "viz_bench",       # viz memory under the rig's traffic in real time (VIZ_BENCH_S, default 60 s)
+    "multihost_bench",  # a lockstep run across three network namespaces against loopback
 )
 
 
