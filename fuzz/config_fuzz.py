@@ -154,9 +154,14 @@ KEYS = ("vehicle.L1_m", "vehicle.L3_m", "vehicle.M1_m", "vehicle.alpha_limit_deg
         "services.mocap.qtm.port", "services.mocap.plausibility.max_speed_mps", "services.logger.chunk_size_bytes",
         "services.viz.queue_capacity", "services.nxt_emulator.faults.loss_prob", "services.qtm_emulator.capture_hz",
         "services.vehicle.nxt.brick_watchdog_ms", "services.bogus.x", "vehicle.L1", "controller.lookahead_m",
-        "path.laps", "limits.timeout_s", "drive.speed_mps", "start.x3_m", "name", "nosuch.key")
+        "path.laps", "limits.timeout_s", "drive.speed_mps", "start.x3_m", "name", "nosuch.key",
+        "bus.lease_ms", "bus.router", "bus.security.tls", "bus.security.mtls", "bus.security.usrpwd",
+        "bus.security.certs_dir", "bus.security.ca_file", "bus.security.cert_file", "bus.security.user",
+        "bus.security.password_file", "bus.security.password_env", "bus.security.access_control",
+        "bus.security.nosuch", "services.viz.grpc_host", "services.viz.grpc_memory_mib")
 VALUES = ("nan", "inf", "-inf", "-1", "0", "1e308", "5e-324", "1e7", "abc", "[[1.0, 0.0], [0.0]]", "[1, 2]", "true",
-          "\"../../x\"", "{a = 1}", "[[0.0, 0.0]]", "1e-3", "3", "0.5", "100000", "\"tcp/0.0.0.0:7447\"", "")
+          "\"../../x\"", "{a = 1}", "[[0.0, 0.0]]", "1e-3", "3", "0.5", "100000", "\"tcp/0.0.0.0:7447\"", "",
+          "\"{role}\"", "\"/etc/shadow\"", "\"0.0.0.0\"", "\"attach\"", "false", "\"{role}/../../x\"")
 
 
 def _set_case(rng: random.Random) -> tuple[list[str], int]:
@@ -200,3 +205,70 @@ def rig_config_set() -> Target:
     return Target("rig_config_set", "--set items (known, unknown, malformed keys; hostile values) over mutated rig "
                   "config files -> load_rig_config, load_scenario", _set_case, _check_set, (ConfigError,),
                   setup=_workdir, timeout_s=5.0)
+
+
+# --- topology files and the agent's offers -----------------------------------------------------------
+
+
+def _topology_case(rng: random.Random) -> tuple[str, int]:
+    return rng.choice(("topology.toml", "topology_lab.toml", "topology_compose.toml", "offer")), rng.randrange(2**31)
+
+
+def _offer_bytes(rng: random.Random) -> bytes:
+    import json
+
+    from rigcore.config import DEFAULT_CONFIG
+    from rigcore.scenario import SCENARIO_DIR
+
+    offer = {"stamp_ns": 0, "seq": 0, "run_id": "r1", "scenario_toml": (SCENARIO_DIR / "straight_reverse.toml").read_text(),
+             "config_toml": DEFAULT_CONFIG.read_text(),
+             "processes": [{"name": "controller", "host": "ctl", "argv": ["--clock", "lockstep", "--seed", "0"]}]}
+    offer = mutate(rng, offer)
+    for p in offer.get("processes") or []:
+        if isinstance(p, dict) and rng.random() < 0.5:
+            p["argv"] = [rng.choice(("--set", "--out", "--clock", "--scenario", "x")), rng.choice(NASTY_STRINGS)]
+    if rng.random() < 0.3:
+        offer["config_toml"] = _toml_text(rng, mutate(rng, tomllib.loads(DEFAULT_CONFIG.read_text())))
+    data = json.dumps(offer, default=str).encode()
+    if rng.random() < 0.2:
+        b = bytearray(data)
+        for _ in range(rng.randint(1, 5)):
+            b[rng.randrange(len(b))] = rng.randrange(256)
+        data = bytes(b)
+    return data
+
+
+def _check_topology(ctx: dict, case: tuple[str, int]) -> None:
+    from rigcore.agent import AgentConfig, check_offer, decode_offer, prepare
+    from rigcore.bus import BusConfig
+    from rigcore.config import REPO_ROOT
+    from rigcore.topology import load_topology
+
+    base, seed = case
+    rng = random.Random(seed)
+    if base == "offer":
+        offer = decode_offer(_offer_bytes(rng))
+        procs = check_offer(offer, "r1", "ctl")
+        if procs:
+            prepare(offer, procs, AgentConfig(host="ctl", bus=BusConfig(), runs_root=ctx["dir"]))
+        return
+    f = ctx["dir"] / "topology.toml"
+    f.write_text(_toml_text(rng, mutate(rng, tomllib.loads((REPO_ROOT / "rig_config" / base).read_text()))),
+                 errors="replace")
+    from rigcore.config import ConfigError
+
+    try:
+        load_topology(f)
+    except ConfigError as exc:
+        if not str(exc).startswith(str(f)):
+            raise Unclear(f"the error does not name the file: {exc}") from None
+        raise
+
+
+def topology_offer() -> Target:
+    from rigcore.agent import OfferRefused
+    from rigcore.config import ConfigError
+
+    return Target("topology_offer", "shipped topologies mutated -> load_topology; hostile run offers (types, "
+                  "arguments, files, bytes) -> the agent's decode, check and prepare", _topology_case,
+                  _check_topology, (ConfigError, OfferRefused), setup=_workdir, timeout_s=5.0)

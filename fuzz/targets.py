@@ -23,6 +23,12 @@ def _rig_config_set() -> Target:
     return rig_config_set()
 
 
+def _topology_offer() -> Target:
+    from .config_fuzz import topology_offer
+
+    return topology_offer()
+
+
 def _mcap_report() -> Target:
     from .mcap_fuzz import target
 
@@ -50,6 +56,7 @@ def _nxt_telegrams() -> Target:
 TARGETS: dict[str, Callable[[], Target]] = {
     "scenario_toml": _scenario_toml,
     "rig_config_set": _rig_config_set,
+    "topology_offer": _topology_offer,
     "mcap_report": _mcap_report,
     "designer_http": _designer_http,
     "qtm_packets": _qtm_packets,

@@ -137,9 +137,11 @@ def test_runs_attached_to_one_router_keep_to_their_rigs(tmp_path):
     (tmp_path / "b").mkdir()
     (tmp_path / "c").mkdir()
     try:
-        # (the live views off: on one machine they would meet on one port; a 1 m line: A drives for 5 s)
+        # (the live views off: on one machine they would meet on one port; B drives a 1 m line, A a 3 m one
+        # for 15 s: longer than C takes to start on a loaded machine, so C finds A's services there)
         quiet = ["--set", "services.viz.live=none", "--set", "path.waypoints_m=[[0, 0], [-1, 0]]"]
-        a = _scenario([short, "--connect", endpoint, "--set", "bus.rig_id=benchA", "--clock", "realtime", *quiet],
+        a = _scenario([short, "--connect", endpoint, "--set", "bus.rig_id=benchA", "--clock", "realtime", *quiet,
+                       "--set", "path.waypoints_m=[[0, 0], [-3, 0]]"],
                       tmp_path / "a")
         a_head = []
         for line in a.stderr:
