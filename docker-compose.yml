@@ -4,7 +4,7 @@
 # router, one agent per host of the topology (a run's processes start in them), and the run's
 # orchestrator as a one-shot `scenario run` with the logger and the viz (docs/architecture.md, "Topology").
 #   docker-compose --profile sim up --build --exit-code-from orchestrator    # RIG_SCENARIO=NAME for another
-#   RIG_NXT_DEVICE=/dev/rfcomm0 RIG_QTM_HOST=192.168.1.20 docker-compose --profile lab up --exit-code-from orchestrator-lab
+#   RIG_NXT_DEVICE=/dev/rfcomm0 RIG_QTM_HOST=192.168.1.20 docker-compose --profile lab up --exit-code-from lab-orchestrator
 # Runs land in ./runs (owned by uid 1000, the image's user). The live view: rerun --connect
 # rerun+http://127.0.0.1:9876/proxy. The router listens on every address of its own container (the
 # others' are not known in advance) and is published on the host's loopback only; the compose network is
@@ -49,7 +49,7 @@ services:
       retries: 12
     profiles: [sim]
 
-  agent-vehicle-lab:
+  lab-agent-vehicle:
     <<: *rig
     command: ["rig", "agent", "--host", "vehicle", "--connect", "tcp/router:7447", "--set", "services.vehicle.nxt.port=/dev/rfcomm0"]
     depends_on: [router]
@@ -77,7 +77,7 @@ services:
       retries: 12
     profiles: [sim]
 
-  agent-mocap-lab:
+  lab-agent-mocap:
     <<: *rig
     command: ["rig", "agent", "--host", "mocap", "--connect", "tcp/router:7447", "--set", "services.mocap.qtm.host=${RIG_QTM_HOST:-}"]
     depends_on: [router]
@@ -105,7 +105,7 @@ services:
 
   orchestrator:
     <<: *rig
-    command: ["scenario", "run", "${RIG_SCENARIO:-park_between_trailers}", "--connect", "tcp/router:7447", "--topology", "rig_config/topology_compose.toml", "--quiet", "--set", "services.viz.grpc_host=172.28.0.10"]
+    command: ["scenario", "run", "${RIG_SCENARIO:-park_between_trailers}", "--connect", "tcp/router:7447", "--topology", "rig_config/topology_compose.toml", "--quiet", "--set", "services.viz.grpc_host=172.28.0.10", "--vehicle", "sim", "--mocap", "sim"]
     depends_on:
       router:
         condition: service_started
@@ -123,15 +123,15 @@ services:
     restart: "no"
     profiles: [sim]
 
-  orchestrator-lab:
+  lab-orchestrator:
     <<: *rig
     command: ["scenario", "run", "${RIG_SCENARIO:-park_between_trailers}", "--connect", "tcp/router:7447", "--topology", "rig_config/topology_compose.toml", "--quiet", "--set", "services.viz.grpc_host=172.28.0.10", "--lab", "--vehicle", "nxt", "--mocap", "qtm"]
     depends_on:
       router:
         condition: service_started
-      agent-vehicle-lab:
+      lab-agent-vehicle:
         condition: service_healthy
-      agent-mocap-lab:
+      lab-agent-mocap:
         condition: service_healthy
       agent-controller:
         condition: service_healthy

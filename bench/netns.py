@@ -44,7 +44,10 @@ class Lab:
 
 
 def _ip(*args: str) -> None:
-    out = subprocess.run(["ip", *args], capture_output=True, text=True)
+    try:
+        out = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        raise Unavailable(f"ip {' '.join(args)}: {exc}") from None
     if out.returncode != 0:
         raise Unavailable(f"ip {' '.join(args)}: {out.stderr.strip() or out.returncode}")
 

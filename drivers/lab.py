@@ -46,3 +46,40 @@ def lab_effects(cfg: RigConfig) -> LabEffects:
         pose_noise_m=qf.noise_pos_mm / 1000.0,
         heading_noise_deg=qf.noise_heading_deg,
     )
+
+
+def _differences(value, default) -> dict:
+    """The fields of a fault struct that differ from its defaults (a fault at its default is off)."""
+    import msgspec
+
+    now, base = msgspec.structs.asdict(value), msgspec.structs.asdict(default)
+    return {k: v for k, v in now.items() if v != base[k] and k != "seed"}
+
+
+def active_faults(cfg: RigConfig, vehicle: str, mocap: str) -> dict:
+    """The emulators' faults a run with ``--vehicle``/``--mocap`` meets, as the console and summary.json
+    state them: per emulator the preset (the brick's) and every fault setting away from its default
+    (``{}``: none). Only the emulators the run starts (``nxt``, ``qtm`` without ``--lab``)."""
+    from .nxt.emulator import FaultConfig
+    from .qtm.emulator import EmulatorFaults
+
+    out: dict = {}
+    if vehicle == "nxt":
+        section = cfg.services.get("nxt_emulator", {})
+        preset = section.get("preset", "paper") if isinstance(section, dict) else "paper"
+        out["nxt_emulator"] = {"preset": preset,
+                               "faults": _differences(build_config(section).faults, FaultConfig())}
+    if mocap == "qtm":
+        qtm = service_section(cfg, "qtm_emulator", QtmEmulatorConfig)
+        out["qtm_emulator"] = {"faults": _differences(qtm.faults, EmulatorFaults())}
+    return out
+
+
+def describe_faults(active: dict) -> str:
+    """One line of :func:`active_faults`: ``nxt emulator (preset paper): steer_backlash_deg=3.0, ...``."""
+    parts = []
+    for name, what in active.items():
+        head = name.replace("_", " ") + (f" (preset {what['preset']})" if "preset" in what else "")
+        body = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in what["faults"].items())
+        parts.append(f"{head}: {body or 'no faults'}")
+    return "; ".join(parts)

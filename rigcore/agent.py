@@ -31,6 +31,7 @@ import argparse
 import logging
 import os
 import queue
+import secrets
 import signal
 import subprocess
 import sys
@@ -43,7 +44,7 @@ import msgspec
 import zenoh
 
 from . import msgs
-from .bus import BusConfig, DecodeErrors, bus_from, decode_sample, open_session
+from .bus import BusConfig, DecodeErrors, Publisher, bus_from, decode_sample, open_session
 from .config import MAX_FILE_BYTES, REPO_ROOT, ConfigError, load_rig_config, parse_set, split_overrides, toml_bytes
 from .keys import Keys
 from .scenario import SCENARIO_SECTIONS, load_scenario
@@ -137,11 +138,14 @@ def prepare(offer: msgs.RunOffer, procs: list[msgs.OfferedProcess], cfg: AgentCo
     run_dir = cfg.runs_root / f"agent-{cfg.host}" / offer.run_id
     for name, text in (("scenario.toml", offer.scenario_toml), ("rig_config.toml", offer.config_toml)):
         toml_bytes(text.encode("utf-8", "surrogatepass"), f"the offer's {name}")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    for name, text in (("scenario.toml", offer.scenario_toml), ("rig_config.toml", offer.config_toml)):
-        tmp = run_dir / f".{name}.tmp"
-        tmp.write_text(text, encoding="utf-8")
-        tmp.replace(run_dir / name)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        for name, text in (("scenario.toml", offer.scenario_toml), ("rig_config.toml", offer.config_toml)):
+            tmp = run_dir / f".{name}.tmp"
+            tmp.write_text(text, encoding="utf-8")
+            tmp.replace(run_dir / name)
+    except OSError as exc:
+        raise OfferRefused(f"{exc.filename or run_dir}: cannot write the run's files: {exc.strerror or exc}") from None
     for p in procs:
         own = [s for s in cfg.sets if s.startswith((f"services.{p.name}.", "bus.security."))]
         rig_over, scen_over = split_overrides(parse_set(_overrides(p.argv) + own), SCENARIO_SECTIONS)
@@ -164,6 +168,9 @@ class Agent:
         self.children: dict[str, subprocess.Popen] = {}
         self.result = AgentResult()
         self.errors = DecodeErrors()
+        self.agent_id = secrets.token_hex(4)
+        self.pub_event: Publisher | None = None
+        self.event_seq = 0
 
     def on_orchestrator(self, sample: zenoh.Sample) -> None:
         run_id = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -174,6 +181,15 @@ class Agent:
         if msg is not None and msg.command == "finish":
             self.events.put(("finish", msg.run_id))
 
+    def say(self, kind: str, run_id: str, line: str) -> None:
+        """Log ``line`` and put it as a RunEvent on ``agent/event``: the run's orchestrator ends a run
+        that waits for this host's processes with it, at once (not after its readiness timeout)."""
+        log.error("%s", line)
+        if self.pub_event is not None:
+            self.pub_event.put(msgs.RunEvent(stamp_ns=time.time_ns(), seq=self.event_seq, source=f"agent/{self.cfg.host}",
+                                             kind=kind, detail=f"run {run_id}: {line}"))
+            self.event_seq += 1
+
     def on_offer(self, sample: zenoh.Sample) -> None:
         self.events.put(("offer", sample.payload.to_bytes()))
 
@@ -181,10 +197,15 @@ class Agent:
         """The run's offer: the answer to a query, or, while the run is still starting, the offer put a
         moment later; None when the run offers nothing (it is gone, or has started without us)."""
         data = None
+        answers = 0
         for reply in session.get(self.keys.run_offer, timeout=OFFER_TIMEOUT_S):
-            if reply.ok is not None:
+            answers += 1
+            if reply.ok is not None and data is None:
                 data = reply.ok.payload.to_bytes()
-                break
+        if answers > 1:
+            # the orchestrator answers once: another answer is something else on the bus speaking for it
+            raise OfferRefused(f"{answers} answers to the offer's query: something else on the bus answers for the "
+                               "run's orchestrator; secure the bus (rig_config/lab_secure.toml)")
         if data is None:
             # told to wait, or asked before the orchestrator declared its queryable: its offer is put
             # once its processes' arguments are known (every run puts one, with none for us or some)
@@ -252,23 +273,32 @@ class Agent:
         try:
             offer = self.fetch_offer(session, run_id)
             if offer is None:
-                log.info("agent %s: run %s offers nothing (it runs no process here, or it has started)",
+                log.info("agent %s: run %s: no offer (the run is gone, or it started without this host)",
                          self.cfg.host, run_id)
                 return False
             procs = check_offer(offer, run_id, self.cfg.host)
             if not procs:
+                log.info("agent %s: run %s runs nothing on this host", self.cfg.host, run_id)
                 return False
             run_dir = prepare(offer, procs, self.cfg)
         except (OfferRefused, ConfigError) as exc:
-            line = f"agent {self.cfg.host}: run {run_id}: refused: {exc}"
+            line = f"agent {self.cfg.host}: refused: {exc}"
             self.result.refused.append(line)
-            log.error("%s", line)
+            self.say("refused", run_id, line)
             return False
         self.result.runs.append(run_id)
         self.start(run_dir, run_id, procs)
+        finishing = False
+        reported: set[str] = set()
         # until every child has exited: the run's finish (or this agent's stop) terminates them; the
         # orchestrator's loss ends them by their own binding to its token
         while any(p.poll() is None for p in self.children.values()):
+            for name, p in self.children.items():
+                if p.poll() is not None and name not in reported and not finishing:
+                    # a process that ended by itself: the orchestrator hears why (its last log line)
+                    reported.add(name)
+                    self.say("exited", run_id, f"agent {self.cfg.host}: {name} exited with {p.returncode}: "
+                                               f"{_last_line(run_dir / 'logs' / f'{name}.log')}")
             if self.stop.is_set():
                 self.terminate()
                 break
@@ -277,21 +307,73 @@ class Agent:
             except queue.Empty:
                 continue
             if kind == "finish" and rid == run_id:
+                finishing = True
                 self.terminate()
+            elif kind == "appeared" and rid != run_id:
+                log.warning("agent %s: run %s started while this host serves run %s: ignored", self.cfg.host,
+                            rid, run_id)
+        for name, p in self.children.items():
+            if p.returncode not in (0, -signal.SIGTERM) and name not in reported and not finishing:
+                self.say("exited", run_id, f"agent {self.cfg.host}: {name} exited with {p.returncode}: "
+                                           f"{_last_line(run_dir / 'logs' / f'{name}.log')}")
         self.reap(run_id)
         return True
 
 
+def _last_line(path: Path) -> str:
+    try:
+        lines = path.read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return "(no log)"
+    return lines[-1][:300] if lines else "(empty log)"
+
+
+def check_runs_root(root: Path) -> None:
+    """The runs root exists or can be made, and takes a file: ConfigError naming it, before any run."""
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        probe = root / f".agent-probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError(f"--runs-root {root}: cannot write there: {exc.strerror or exc}") from None
+
+
+AGENT_CLAIM_TIMEOUT_S = 2.0
+"""How long the agent waits for the router's answer of its host's agents [s]."""
+
+
+def _plain_beyond_loopback(bus: BusConfig) -> bool:
+    return not bus.security.enabled and any(not any(h in ep for h in ("/127.", "/[::1]", "/localhost:"))
+                                            for ep in bus.connect)
+
+
 def run(cfg: AgentConfig, stop: threading.Event, ready: threading.Event | None = None) -> AgentResult:
-    """Serve runs until ``stop`` is set (or after one run with ``cfg.once``)."""
+    """Serve runs until ``stop`` is set (or after one run with ``cfg.once``). ConfigError when another
+    agent of the host is on the router, or the runs root cannot be written."""
+    check_runs_root(cfg.runs_root)
+    if _plain_beyond_loopback(cfg.bus):
+        log.warning("agent %s: %s is plain TCP beyond loopback: whoever reaches the router can offer this agent a "
+                    "run and drive its processes; secure the bus (rig_config/lab_secure.toml)", cfg.host,
+                    ", ".join(cfg.bus.connect))
     agent = Agent(cfg, stop)
     session = open_session(cfg.bus)
     try:
+        own = agent.keys.agent_alive(cfg.host, agent.agent_id)
+        token = session.liveliness().declare_token(own)
+        # declared first, looked for after: of two agents of one host starting at once, both refuse
+        others = sorted({str(r.ok.key_expr) for r in session.liveliness().get(agent.keys.agent_alive(cfg.host),
+                                                                              timeout=AGENT_CLAIM_TIMEOUT_S)
+                         if r.ok is not None} - {own})
+        if others:
+            token.undeclare()
+            raise ConfigError(f"another agent of host {cfg.host!r} is on the router ({', '.join(others)}): one agent "
+                              "per host, else both would start its processes")
+        agent.pub_event = Publisher(session, agent.keys.event("agent"), msgs.RunEvent)
         control = session.declare_subscriber(agent.keys.run_control, agent.on_control)
         offers = session.declare_subscriber(agent.keys.run_offer, agent.on_offer)
         watch = session.liveliness().declare_subscriber(agent.keys.orchestrator_alive("*"), agent.on_orchestrator,
                                                         history=True)
-        token = session.liveliness().declare_token(agent.keys.agent_alive(cfg.host))
         log.info("agent %s: waiting for runs of rig %s", cfg.host, cfg.bus.rig_id)
         if ready is not None:
             ready.set()

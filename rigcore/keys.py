@@ -57,9 +57,15 @@ class Keys:
         """The orchestrator's queryable: the :class:`~rigcore.msgs.RunOffer` of the run that is starting."""
         return self._k("orchestrator", "offer")
 
-    def agent_alive(self, host: str) -> str:
-        """The token of the agent of ``host`` (:mod:`rigcore.agent`)."""
-        return f"{PREFIX}/{self.rig_id}/alive/agent/{host}"
+    def agent_alive(self, host: str, agent_id: str = "*") -> str:
+        """The token of an agent of ``host`` (:mod:`rigcore.agent`), one key per agent so that a second
+        agent of a host is seen; ``agent_id`` ``*``: any agent of it (``host`` ``*``: of any host)."""
+        return f"{PREFIX}/{self.rig_id}/alive/agent/{host}/{agent_id}"
+
+    @property
+    def agents_prefix(self) -> str:
+        """What every agent's token starts with."""
+        return f"{PREFIX}/{self.rig_id}/alive/agent/"
 
     @property
     def clock_tick(self) -> str:

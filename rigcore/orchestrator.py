@@ -34,9 +34,11 @@ from pathlib import Path
 
 import msgspec
 import numpy as np
+import zenoh
 
 from . import msgs
-from .bus import BusConfig, Publisher, encoding_for, free_tcp_port, host_router, loopback_endpoint, open_session, watch_alive
+from .bus import (BusConfig, DecodeErrors, Publisher, decode_sample, encoding_for, free_tcp_port, host_router,
+                  loopback_endpoint, open_session, watch_alive)
 from .config import REPO_ROOT, ConfigError, load_rig_config, load_rig_config_raw, parse_set, split_overrides
 from .feasibility import check_before_run
 from .keys import Keys
@@ -113,7 +115,10 @@ def resolve_clock(opts: RunOptions) -> str:
     return opts.clock
 
 
-def check_choices(opts: RunOptions) -> None:
+def check_choices(opts: RunOptions, mocap_here: bool = True) -> RunOptions:
+    """The clock and backends checked; returns ``opts`` with a replay file made absolute (the services
+    run in the checkout, not in the caller's directory). A replay on another host is that host's file:
+    its mocap checks it there."""
     if opts.clock is not None and opts.clock not in CLOCK_MODES:
         raise ConfigError(f"--clock {opts.clock!r}: unknown; valid: {', '.join(CLOCK_MODES)}")
     # the services' own tables and checks, before any process starts
@@ -121,10 +126,13 @@ def check_choices(opts: RunOptions) -> None:
     from drivers.vehicle import VEHICLE_BACKENDS
 
     kind, path = parse_source(opts.mocap)
-    if kind == "replay" and not Path(path).is_file():
-        raise ConfigError(f"--mocap {opts.mocap}: {path}: no such recording")
+    if kind == "replay" and mocap_here:
+        if not Path(path).is_file():
+            raise ConfigError(f"--mocap {opts.mocap}: {path}: no such recording")
+        opts = dataclasses.replace(opts, mocap=f"replay:{Path(path).resolve()}")
     if opts.vehicle not in VEHICLE_BACKENDS:
         raise ConfigError(f"--vehicle {opts.vehicle!r}: unknown backend; valid: {', '.join(VEHICLE_BACKENDS)}")
+    return opts
 
 
 class Progress:
@@ -318,7 +326,7 @@ def claim_rig(session, keys: Keys, run_id: str, endpoint: str):
     token = session.liveliness().declare_token(own)
     try:
         # the agents of other hosts wait for runs: they hold nothing
-        agents = keys.agent_alive("")
+        agents = keys.agents_prefix
         holders = sorted({str(r.ok.key_expr) for r in session.liveliness().get(keys.alive_all,
                                                                              timeout=RIG_CLAIM_TIMEOUT_S)
                           if r.ok is not None and not str(r.ok.key_expr).startswith(agents)} - {own})
@@ -355,7 +363,7 @@ def run(opts: RunOptions) -> tuple[int, Path | None]:
     # the topology's backends unless the command line names one
     opts = dataclasses.replace(opts, vehicle=opts.vehicle or topology.backend("vehicle"),
                                mocap=opts.mocap or topology.backend("mocap"))
-    check_choices(opts)
+    opts = check_choices(opts, mocap_here="mocap" not in topology.remote())
     clock = resolve_clock(opts)
     rig_over, scen_over = split_overrides(parse_set(opts.overrides), SCENARIO_SECTIONS)
     cfg = load_rig_config(opts.config, rig_over)
@@ -442,9 +450,15 @@ def check_agents(session, plan: RunPlan, hosts: list[str]) -> None:
     how to start it: a missing agent is found at once, not after the readiness timeout."""
     if not hosts:
         return
-    found = {str(r.ok.key_expr).rsplit("/", 1)[-1]
-             for r in session.liveliness().get(plan.keys.agent_alive("*"), timeout=AGENT_TIMEOUT_S)
-             if r.ok is not None}
+    found: dict[str, int] = {}
+    for r in session.liveliness().get(plan.keys.agent_alive("*", "*"), timeout=AGENT_TIMEOUT_S):
+        if r.ok is not None:
+            host = str(r.ok.key_expr)[len(plan.keys.agents_prefix):].split("/", 1)[0]
+            found[host] = found.get(host, 0) + 1
+    twice = [h for h in hosts if found.get(h, 0) > 1]
+    if twice:
+        raise ConfigError(f"{found[twice[0]]} agents of host {twice[0]} on the router at {plan.endpoint}: each would "
+                          f"start {', '.join(plan.topology.on(twice[0]))}; stop all but one")
     missing = [h for h in hosts if h not in found]
     if missing:
         raise ConfigError(f"no agent of host {', '.join(missing)} on the router at {plan.endpoint}: the topology runs "
@@ -472,6 +486,9 @@ def _run_and_summarise(plan: RunPlan, orch: Orchestra, interrupted: list[str]) -
     remote = [n for n in plan.topology.remote() if n in services]
     local = [n for n in services if n not in remote]
     offer_q = None
+    emulated_faults: dict = {}
+    agents_lost: list[str] = []
+    agent_says: list[str] = []
     # what the agents of other hosts are told: nothing until the processes' arguments are known
     offer: list[bytes | None] = [None]
 
@@ -489,6 +506,32 @@ def _run_and_summarise(plan: RunPlan, orch: Orchestra, interrupted: list[str]) -
         router = (open_session(BusConfig(rig_id=rig_id, connect=[endpoint], lease_ms=cfg.bus.lease_ms,
                                          security=cfg.bus.security, role="orchestrator")) if attach
                   else host_router(endpoint, lease_ms=cfg.bus.lease_ms, security=cfg.bus.security))
+        alive_lock = threading.Condition()
+        # declared before the token, which agents act on at once. The agents of the hosts this run uses:
+        # one that goes mid-run leaves its processes to end as orphans when the run does (said in the
+        # summary), and is not waited for at the end
+        remote_hosts = {plan.topology.processes[n].host for n in remote}
+
+        def on_agent(sample) -> None:
+            host = str(sample.key_expr)[len(keys.agents_prefix):].split("/", 1)[0]
+            if sample.kind == zenoh.SampleKind.DELETE and host in remote_hosts:
+                with alive_lock:
+                    agents_lost.append(host)
+                    alive_lock.notify_all()
+
+        agent_errors = DecodeErrors()
+
+        def on_agent_event(sample) -> None:
+            # an agent that refused this run's offer, or whose process ended by itself: the run stops now
+            ev = decode_sample(sample, msgs.RunEvent, agent_errors)
+            if (ev is not None and ev.kind in ("refused", "exited") and ev.source.startswith("agent/")
+                    and ev.source[len("agent/"):] in remote_hosts and ev.detail.startswith(f"run {run_id}: ")):
+                with alive_lock:
+                    agent_says.append(ev.detail[len(f"run {run_id}: "):])
+                    alive_lock.notify_all()
+
+        agent_subs = [router.liveliness().declare_subscriber(keys.agent_alive("*", "*"), on_agent),
+                      router.declare_subscriber(keys.event("agent"), on_agent_event)] if remote else []
         # before any service starts: a service bound to this run stops when this token goes
         orch_token = claim_rig(router, keys, run_id, endpoint)
         # declared with the token: an agent that sees the token asks at once (and is told to wait)
@@ -514,10 +557,15 @@ def _run_and_summarise(plan: RunPlan, orch: Orchestra, interrupted: list[str]) -
             extra[name] += [x for item in plan.topology.processes[name].set for x in ("--set", item)]
         env = service_env()
         emulators = start_emulators(opts, orch, env, endpoint, rig_id, run_id, sc_path, cfg_path, seed, extra)
+        if emulators:
+            # what the emulated devices do wrong: said before the run, and kept in its summary
+            from drivers.lab import active_faults, describe_faults
+
+            emulated_faults.update(active_faults(cfg, opts.vehicle, opts.mocap))
+            progress.say(f"{sc.name}: emulated lab: {describe_faults(emulated_faults)}")
         check_agents(router, plan, sorted({plan.topology.processes[n].host for n in remote}))
         alive: set[str] = set()
         lost: list[str] = []
-        alive_lock = threading.Condition()
 
         def on_alive(name: str, up: bool) -> None:
             with alive_lock:
@@ -567,6 +615,8 @@ def _run_and_summarise(plan: RunPlan, orch: Orchestra, interrupted: list[str]) -
             while not set(services) <= alive:
                 if interrupted:
                     raise ConfigError(f"{interrupted[0]} before the run started")
+                if agent_says:
+                    raise ConfigError(agent_says[0])
                 dead = orch.exited()
                 if dead:
                     name, rc = next(iter(dead.items()))
@@ -600,10 +650,17 @@ def _run_and_summarise(plan: RunPlan, orch: Orchestra, interrupted: list[str]) -
                 name, rc = next(iter(dead.items()))
                 return f"emulator {name} exited with {rc}"
             with alive_lock:
+                if agent_says:
+                    return agent_says[0]
                 return f"service lost: {lost[0]}" if lost else None
 
         if clock == "lockstep":
-            for k in range(max_ticks + 1):
+            # tick 0 only once the controller runs: arm/start and the ticks leave on two publishers, and
+            # Zenoh orders per publisher only, so a controller could otherwise take tick 0 before start
+            gone = _wait_running(inbox, check_lost)
+            if gone:
+                status, detail = "aborted", gone
+            for k in range(max_ticks + 1 if not gone else 0):
                 sim_now_ns[0] = k * period_ns
                 pub_tick.put(msgs.ClockTick(stamp_ns=k * period_ns, seq=k, tick=k))
                 done: set[str] = set()
@@ -660,7 +717,9 @@ def _run_and_summarise(plan: RunPlan, orch: Orchestra, interrupted: list[str]) -
         stopping.close()
         control("finish")
         _wait_logger_finished(inbox, orch)
-        _wait_remote_gone(alive, alive_lock, remote)
+        _wait_remote_gone(alive, alive_lock, [n for n in remote if plan.topology.processes[n].host not in agents_lost])
+        for sub in agent_subs:
+            sub.undeclare()
         live_sub.undeclare()
         inbox.close()
     except Exception as exc:
@@ -694,6 +753,12 @@ def _run_and_summarise(plan: RunPlan, orch: Orchestra, interrupted: list[str]) -
         _stderr(f"{sc.name}: {summary['error']}")
     summary["run_id"] = run_id
     summary["hosts"] = {h: plan.topology.on(h) for h in plan.topology.hosts()}
+    # the emulators' faults of this run ({}: no emulator ran)
+    summary["emulated_faults"] = emulated_faults
+    if agents_lost:
+        summary["agents_lost"] = sorted(set(agents_lost))
+        _stderr(f"{sc.name}: warning: the agent of host {', '.join(summary['agents_lost'])} went during the run; "
+                "its processes ended with the run, as orphans")
     summary["feasibility"] = [f.as_dict() for f in findings]
     # run with --force past the analysis's errors: the verdict is of a path it said cannot be driven
     summary["forced"] = any(f.level == "error" for f in findings)
@@ -863,6 +928,20 @@ def _status_of(st: msgs.ControllerState) -> tuple[str, str]:
     if st.guard.startswith("vehicle estop"):
         return "aborted", f"the {st.guard[len('vehicle '):]} (not this run's abort) stopped the vehicle"
     return "stopped", st.guard
+
+
+def _wait_running(inbox: Inbox, check_lost, timeout_s: float = TICK_TIMEOUT_S) -> str | None:
+    """Until the controller's mode event says RUNNING (after ``start``); why not, or None."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        gone = check_lost()
+        if gone:
+            return gone
+        item = inbox.get(0.05)
+        if item is not None and isinstance(item[1], msgs.RunEvent) and item[1].kind == "mode" \
+                and item[1].detail.endswith("-> RUNNING"):
+            return None
+    return f"service lost: the controller did not start within {timeout_s:.0f} s"
 
 
 def _wait_controller_stopped(inbox: Inbox, alive: set, lock: threading.Condition, timeout_s: float = 5.0) -> bool:

@@ -49,7 +49,7 @@ PUTS: dict[str, tuple[str, ...]] = {
     "viz": ("rig/*/viz/**",),
     "nxt_emulator": ("rig/*/vehicle/truth",),
     "qtm_emulator": (),
-    "agent": (),
+    "agent": ("rig/*/agent/**",),
 }
 """The keys each role may put (and delete) on the router; nobody else may. So only the controller's
 identity commands the vehicle (``controller/command``) and only the orchestrator's controls the run
@@ -59,7 +59,7 @@ plant and publishes its truth."""
 TOKENS: dict[str, tuple[str, ...]] = {role: (f"rig/*/alive/{role}",) for role in PUTS}
 """The liveliness token each role may declare (the orchestrator's carries its run id)."""
 TOKENS["orchestrator"] = ("rig/*/alive/orchestrator/**",)
-TOKENS["agent"] = ("rig/*/alive/agent/*",)
+TOKENS["agent"] = ("rig/*/alive/agent/*/*",)
 QUERYABLES: dict[str, tuple[str, ...]] = {"orchestrator": ("rig/*/orchestrator/offer",)}
 """What a role may answer queries on: the orchestrator offers its run to the agents of other hosts."""
 

@@ -83,7 +83,8 @@ def check_set(item: str, name: str, source: str) -> None:
     """A per-process ``KEY=VALUE``: a well-formed setting under ``services.<name>.``, or ConfigError."""
     key, sep, value = item.partition("=")
     if not sep or not key.startswith(f"services.{name}.") or len(item) > 4096:
-        raise ConfigError(f"{source}: {item!r}: a setting of this process only: services.{name}.KEY=VALUE "
+        shown = item if len(item) <= 80 else item[:77] + "..."
+        raise ConfigError(f"{source}: {shown!r}: a setting of this process only: services.{name}.KEY=VALUE "
                           "(at most 4096 characters)")
 
 
@@ -161,7 +162,10 @@ def compose_yaml(topo: Topology, source: Path | None) -> str:
     (with a liveness healthcheck and a restart policy: an agent starts nothing without a run), and the
     orchestrator as a one-shot ``scenario run`` that waits for every agent to be healthy. Two profiles:
     ``sim`` (the topology's backends) and ``lab`` (the NXT and QTM, their addresses from the environment)."""
-    src = source.relative_to(REPO_ROOT) if source is not None and source.is_relative_to(REPO_ROOT) else source
+    if source is None or not source.resolve().is_relative_to(REPO_ROOT):
+        raise ConfigError(f"{source}: a compose file's topology is in the checkout (the image has the checkout, "
+                          "not this file): put it under rig_config/")
+    src = source.resolve().relative_to(REPO_ROOT)
     hosts = [h for h in topo.hosts() if h != topo.orchestrator]
     out = [
         f"# Written by `rig compose --topology {src}` from that file: edit it, then",
@@ -170,7 +174,7 @@ def compose_yaml(topo: Topology, source: Path | None) -> str:
         "# router, one agent per host of the topology (a run's processes start in them), and the run's",
         "# orchestrator as a one-shot `scenario run` with the logger and the viz (docs/architecture.md, \"Topology\").",
         "#   docker-compose --profile sim up --build --exit-code-from orchestrator    # RIG_SCENARIO=NAME for another",
-        "#   RIG_NXT_DEVICE=/dev/rfcomm0 RIG_QTM_HOST=192.168.1.20 docker-compose --profile lab up --exit-code-from orchestrator-lab",
+        "#   RIG_NXT_DEVICE=/dev/rfcomm0 RIG_QTM_HOST=192.168.1.20 docker-compose --profile lab up --exit-code-from lab-orchestrator",
         "# Runs land in ./runs (owned by uid 1000, the image's user). The live view: rerun --connect",
         "# rerun+http://127.0.0.1:9876/proxy. The router listens on every address of its own container (the",
         "# others' are not known in advance) and is published on the host's loopback only; the compose network is",
@@ -207,7 +211,8 @@ def compose_yaml(topo: Topology, source: Path | None) -> str:
         procs = topo.on(host)
         lab = [p for p in procs if p in LAB]
         for profile in ("sim", "lab") if lab else ("sim lab",):
-            name = f"agent-{host}" + ("-lab" if profile == "lab" else "")
+            # the lab's variant as lab-agent-<host>: no host name can make it another's sim name
+            name = ("lab-" if profile == "lab" else "") + f"agent-{host}"
             argv = ["rig", "agent", "--host", host, "--connect", ROUTER]
             devices: list[str] = []
             if profile == "lab":
@@ -233,13 +238,21 @@ def compose_yaml(topo: Topology, source: Path | None) -> str:
             if devices:
                 out += ["    devices:"] + [f"      - {d}" for d in devices]
             out.append(f"    profiles: [{', '.join(profile.split())}]")
-    topo_file = str(src) if src is not None else "rig_config/topology.toml"
     for profile in ("sim", "lab"):
-        name = "orchestrator" + ("-lab" if profile == "lab" else "")
-        argv = ["scenario", "run", "${RIG_SCENARIO:-park_between_trailers}", "--connect", ROUTER, "--topology", topo_file,
+        name = ("lab-" if profile == "lab" else "") + "orchestrator"
+        argv = ["scenario", "run", "${RIG_SCENARIO:-park_between_trailers}", "--connect", ROUTER, "--topology", str(src),
                 "--quiet", "--set", f"services.viz.grpc_host={ORCHESTRATOR_IP}"]
+        devices = []
         if profile == "lab":
             argv += ["--lab", "--vehicle", "nxt", "--mocap", "qtm"]
+            # the lab's devices of the processes on the orchestrator's own host
+            for p in topo.on(topo.orchestrator):
+                if p in LAB:
+                    argv += [x for item in LAB[p]["set"] for x in ("--set", item)]
+                    devices += LAB[p]["devices"]
+        else:
+            # the simulated vehicle and mocap, whatever backends the topology names for the lab
+            argv += ["--vehicle", "sim", "--mocap", "sim"]
         out += [
             "",
             f"  {name}:",
@@ -258,6 +271,8 @@ def compose_yaml(topo: Topology, source: Path | None) -> str:
             "    ports:",
             '      - "127.0.0.1:9876:9876"',
             '    restart: "no"',
-            f"    profiles: [{profile}]",
         ]
+        if devices:
+            out += ["    devices:"] + [f"      - {d}" for d in devices]
+        out.append(f"    profiles: [{profile}]")
     return "\n".join(out) + "\n"

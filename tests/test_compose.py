@@ -52,7 +52,7 @@ def test_every_host_of_the_topology_has_a_healthy_agent_before_the_orchestrator_
     services = _services(text)
     _, topo = load_topology(REPO / "rig_config" / "topology_compose.toml")
     others = [h for h in topo.hosts() if h != topo.orchestrator]
-    for profile, orch in (("sim", "orchestrator"), ("lab", "orchestrator-lab")):
+    for profile, orch in (("sim", "orchestrator"), ("lab", "lab-orchestrator")):
         in_profile = {n: b for n, b in services.items() if re.search(rf"profiles: \[.*\b{profile}\b", b)}
         assert orch in in_profile and "router" in in_profile
         for host in others:
@@ -64,8 +64,35 @@ def test_every_host_of_the_topology_has_a_healthy_agent_before_the_orchestrator_
         assert 'restart: "no"' in in_profile[orch]
         assert "--topology\", \"rig_config/topology_compose.toml\"" in in_profile[orch]
     # the lab's agents take the device and the QTM host from the environment
-    assert "${RIG_NXT_DEVICE:-/dev/rfcomm0}:/dev/rfcomm0" in services["agent-vehicle-lab"]
-    assert "${RIG_QTM_HOST:-}" in services["agent-mocap-lab"]
+    assert "${RIG_NXT_DEVICE:-/dev/rfcomm0}:/dev/rfcomm0" in services["lab-agent-vehicle"]
+    assert "${RIG_QTM_HOST:-}" in services["lab-agent-mocap"]
+    # the sim profile simulates whatever the topology names for the lab; the lab profile drives the devices
+    assert '"--vehicle", "sim", "--mocap", "sim"' in services["orchestrator"]
+    assert '"--lab", "--vehicle", "nxt", "--mocap", "qtm"' in services["lab-orchestrator"]
+
+
+def test_compose_names_never_clash_and_the_orchestrators_host_gets_its_devices():
+    """Hosts ``veh`` and ``veh-lab``: each has its own agent in each profile (a lab variant named
+    ``agent-veh-lab`` would have replaced the second host's agent). A vehicle on the orchestrator's host:
+    the lab orchestrator gets the device."""
+    from rigcore.config import REPO_ROOT
+    from rigcore.topology import ProcessSpec, Topology
+
+    topo = Topology(version=1, orchestrator="hub", processes={
+        "logger": ProcessSpec(host="hub"), "viz": ProcessSpec(host="hub"), "vehicle": ProcessSpec(host="hub"),
+        "mocap": ProcessSpec(host="veh"), "controller": ProcessSpec(host="veh-lab")})
+    text = compose_yaml(topo, REPO_ROOT / "rig_config" / "t.toml")
+    names = re.findall(r"^  ([a-z][a-z0-9-]*):$", text.split("\nservices:\n", 1)[1], flags=re.M)
+    assert len(names) == len(set(names)), names
+    assert {"agent-veh", "lab-agent-veh", "agent-veh-lab"} <= set(names)
+    services = _services(text)
+    assert "/dev/rfcomm0" in services["lab-orchestrator"] and "/dev/rfcomm0" not in services["orchestrator"]
+
+
+def test_a_topology_outside_the_checkout_is_refused(tmp_path, capsys):
+    (tmp_path / "t.toml").write_text((REPO / "rig_config" / "topology_compose.toml").read_text())
+    assert rig_main(["compose", "--topology", str(tmp_path / "t.toml")]) == 2
+    assert "put it under rig_config/" in capsys.readouterr().err
 
 
 def test_containers_run_as_a_user_and_publish_on_loopback_only():

@@ -31,6 +31,10 @@ def test_park_between_trailers_through_both_emulators_passes_close_to_the_direct
     s = json.loads((run_dir / "summary.json").read_text())
     assert code == 0, s
     assert s["status"] == "goal" and s["passed"] and s["clock"] == "realtime"
+    # the summary says which faults the emulators had: the brick's preset and its settings, QTM's none
+    assert s["emulated_faults"]["nxt_emulator"]["preset"] == "paper"
+    assert s["emulated_faults"]["nxt_emulator"]["faults"]["steer_backlash_deg"] == 3.0
+    assert s["emulated_faults"]["qtm_emulator"] == {"faults": {}}
     cfg = load_rig_config()
     sc = load_scenario("park_between_trailers")
     d = run_scenario(sc, cfg)

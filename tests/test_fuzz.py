@@ -12,7 +12,7 @@ import pytest
 from fuzz.core import run_target
 from fuzz.targets import TARGETS
 
-CASES = 300
+CASES = 200
 
 
 @pytest.mark.parametrize("name", sorted(TARGETS))

@@ -22,3 +22,21 @@ def test_paper_lab_is_the_paper_preset_plus_late_positions():
     emu = build_config(dict(cfg.services["nxt_emulator"]))
     assert emu.faults == fault_presets()["paper"]
     assert cfg.services["qtm_emulator"]["faults"] == {"latency_ms": 600.0}
+
+
+def test_the_active_faults_are_those_away_from_their_defaults():
+    """What the console and summary.json state: the brick's preset and each fault setting it changes,
+    QTM's faults set in the config; nothing for an emulator the run does not start."""
+    from drivers.lab import active_faults, describe_faults
+    from rigcore.config import load_rig_config
+
+    cfg = load_rig_config(None, {"services.nxt_emulator.preset": "ideal", "services.nxt_emulator.faults.steer_lag_ms": 70.0,
+                                 "services.qtm_emulator.faults.latency_ms": 12.5})
+    active = active_faults(cfg, "nxt", "qtm")
+    assert active == {"nxt_emulator": {"preset": "ideal", "faults": {"steer_lag_ms": 70.0}},
+                      "qtm_emulator": {"faults": {"latency_ms": 12.5}}}
+    assert describe_faults(active) == "nxt emulator (preset ideal): steer_lag_ms=70; qtm emulator: latency_ms=12.5"
+    assert active_faults(cfg, "sim", "sim") == {}
+    paper = active_faults(load_rig_config(), "nxt", "sim")["nxt_emulator"]
+    assert paper["preset"] == "paper" and paper["faults"]["steer_rate_dps"] == 180.0
+    assert describe_faults({"qtm_emulator": {"faults": {}}}) == "qtm emulator: no faults"

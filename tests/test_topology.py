@@ -154,3 +154,119 @@ def test_agent_arguments_are_checked_before_anything_runs(argv, says):
     with pytest.raises(ConfigError, match=None) as err:
         config_from_args(agent_parser().parse_args(argv))
     assert says in str(err.value), str(err.value)
+
+
+# -- agents on a router -----------------------------------------------------------------------------------
+
+class AgentThread:
+    """``rigcore.agent.run`` in a thread (its processes are real subprocesses), ready when its token is."""
+
+    def __init__(self, endpoint: str, host: str, runs_root, *extra: str):
+        import threading
+
+        from rigcore import agent
+
+        self.cfg = config_from_args(agent_parser().parse_args(
+            ["--host", host, "--connect", endpoint, "--runs-root", str(runs_root), *extra]))
+        self.stop, self.ready = threading.Event(), threading.Event()
+        self.result, self.error = None, None
+
+        def target():
+            try:
+                self.result = agent.run(self.cfg, self.stop, self.ready)
+            except BaseException as exc:
+                self.error = exc
+                self.ready.set()
+
+        self.thread = threading.Thread(target=target, daemon=True)
+        self.thread.start()
+        assert self.ready.wait(30)
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(30)
+
+
+def test_a_second_agent_of_a_host_is_refused(endpoint, tmp_path):
+    first = AgentThread(endpoint, "ctl", tmp_path)
+    try:
+        assert first.error is None
+        second = AgentThread(endpoint, "ctl", tmp_path)
+        second.thread.join(10)
+        assert isinstance(second.error, ConfigError) and "another agent of host 'ctl'" in str(second.error)
+        other = AgentThread(endpoint, "veh", tmp_path)
+        assert other.error is None
+        other.close()
+    finally:
+        first.close()
+
+
+def test_a_host_with_two_agents_is_refused_by_the_run(endpoint, tmp_path):
+    """Two tokens of host ``ctl`` (agents started at the same moment): the run names them, starts nothing."""
+    from rigcore import bus
+    from rigcore.keys import Keys
+
+    s = bus.open_session(bus.BusConfig(connect=[endpoint]))
+    tokens = [s.liveliness().declare_token(Keys("rig0").agent_alive("ctl", i)) for i in ("a1", "b2")]
+    veh = s.liveliness().declare_token(Keys("rig0").agent_alive("veh", "c3"))
+    try:
+        with pytest.raises(ConfigError, match="2 agents of host ctl on the router"):
+            run(RunOptions(scenario="straight_reverse", topology=str(_write(tmp_path, GOOD)), connect=endpoint,
+                           runs_root=tmp_path / "runs", progress=False))
+    finally:
+        for t in (*tokens, veh):
+            t.undeclare()
+        s.close()
+
+
+def test_a_remote_process_that_exits_ends_the_run_at_once_with_its_line(endpoint, tmp_path):
+    """The mocap of host ``veh`` replays a file that is not on that machine: it exits with 2, its agent
+    says so, and the run stops with that line at once, not after the 120 s readiness timeout."""
+    import time
+
+    topo = _write(tmp_path, GOOD.replace('mocap = { host = "veh" }',
+                                         f'mocap = {{ host = "veh", backend = "replay:{tmp_path / "gone.mcap"}" }}'))
+    agents = [AgentThread(endpoint, h, tmp_path / "agents") for h in ("ctl", "veh")]
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(ConfigError, match=r"agent veh: mocap exited with 2: .*no such recording"):
+            run(RunOptions(scenario="straight_reverse", topology=str(topo), connect=endpoint,
+                           runs_root=tmp_path / "runs", progress=False))
+        assert time.monotonic() - t0 < 60
+    finally:
+        for a in agents:
+            a.close()
+    assert all(a.error is None for a in agents)
+
+
+def test_a_second_answer_to_the_offer_is_refused(endpoint, tmp_path):
+    """On a plain bus something else answers the offer's query with its own offer: the agent refuses the
+    run rather than take either, and the run stops with that line."""
+    from rigcore import bus
+    from rigcore.keys import Keys
+
+    keys = Keys("rig0")
+    forged = msgs.encode(_offer(run_id="x"))
+    s = bus.open_session(bus.BusConfig(connect=[endpoint]))
+    q = s.declare_queryable(keys.run_offer, lambda query: query.reply(keys.run_offer, forged))
+    agents = [AgentThread(endpoint, h, tmp_path / "agents") for h in ("ctl", "veh")]
+    try:
+        # (an agent that asks before the orchestrator's queryable is there gets the forged answer alone,
+        # and refuses it as another run's)
+        with pytest.raises(ConfigError, match="refused: (2 answers to the offer's query|the offer is of run 'x')"):
+            run(RunOptions(scenario="straight_reverse", topology=str(_write(tmp_path, GOOD)), connect=endpoint,
+                           runs_root=tmp_path / "runs", progress=False))
+    finally:
+        for a in agents:
+            a.close()
+        q.undeclare()
+        s.close()
+    assert all(a.result.refused for a in agents) and not any(a.result.runs for a in agents)
+
+
+def test_an_unwritable_runs_root_is_refused_when_the_agent_starts(endpoint, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    a = AgentThread(endpoint, "ctl", blocker / "runs")
+    a.thread.join(10)
+    assert isinstance(a.error, ConfigError) and "--runs-root" in str(a.error)
