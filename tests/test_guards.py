@@ -140,6 +140,26 @@ def test_stale_mocap_holds_then_stops(zenoh_router):
         assert cmd.mode == "stop" and cmd.v_mps == 0.0
 
 
+def test_a_stop_leaves_no_gap_in_the_controllers_states(zenoh_router):
+    """A stop publishes one command more than the ticks do; the states keep their own count, so the
+    logger, which counts a gap in a key's seq as a lost message, finds none (the hour-long soak had
+    counted one at its end)."""
+    from services.controller.service import run
+
+    router, endpoint = zenoh_router
+    with _service_in_thread(run, router, endpoint, "controller", "gapless") as ctx:
+        tap = _Tap(router, [ctx.keys.controller_state])
+        ctl = Publisher(router, ctx.keys.run_control, msgs.RunControl)
+        seqs = []
+        tap.until(lambda m: seqs.append(m.seq) or len(seqs) > 5, 30.0)
+        ctl.put(msgs.RunControl(stamp_ns=time.time_ns(), seq=0, command="arm", run_id="r1"))
+        ctl.put(msgs.RunControl(stamp_ns=time.time_ns(), seq=1, command="stop", run_id="r1", reason="test"))
+        stopped = []
+        tap.until(lambda m: seqs.append(m.seq) or (m.mode == "STOPPED" and stopped.append(m.seq) is None
+                                                   and len(stopped) > 5), 10.0)
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+
+
 def test_the_vehicle_obeys_only_its_runs_commands_and_a_stop_latches(zenoh_router):
     """Bound to run r1: an intruder's drive commands (another run id, or none) are ignored and counted;
     r1's drive; after r1's stop the vehicle stays at rest whatever r1 commands, until a new run arms it

@@ -82,6 +82,10 @@ class ControllerService:
         self.mode = "IDLE"
         self.guard = ""
         self.seq = 0
+        """Of the commands (every tick's and every stop's): what TickDone announces."""
+        self.state_seq = 0
+        """Of the states, one per tick: a stop's extra command must not leave a gap in them (the logger
+        counts a gap as a lost message)."""
         self.event_seq = 0
         self.run_tick = 0
         self.pose: tuple[float, float, float] | None = None
@@ -221,7 +225,7 @@ class ControllerService:
             err = float(distance_to_segments(self._pt, self.segs)[0])
         b3, b2 = self.beta if self.beta is not None else (0.0, 0.0)
         self.pub_state.put(msgs.ControllerState(
-            stamp_ns=t_ns, seq=self.seq, mode=self.mode, tick=k, alpha_rad=float(self.alpha), v_mps=float(v),
+            stamp_ns=t_ns, seq=self.state_seq, mode=self.mode, tick=k, alpha_rad=float(self.alpha), v_mps=float(v),
             beta3_rad=float(b3), beta2_rad=float(b2), beta3d_rad=float(m[M_B3D]), beta3e_rad=float(m[M_B3E]),
             alpha_e_rad=float(m[M_AE]), beta2e_rad=float(m[M_B2E]), theta_e_rad=float(m[M_THE]),
             look_x_m=float(m[M_GX]), look_y_m=float(m[M_GY]), s_m=float(m[M_S]), path_length_m=self.path.length_m,
@@ -232,6 +236,7 @@ class ControllerService:
             pursuit_theta_rad=used[2] if used else None,
         ))
         self.seq += 1
+        self.state_seq += 1
         return self.seq - 1
 
     def safe_stop(self, reason: str = "controller exiting") -> None:
