@@ -52,8 +52,12 @@ def _slope_mb_per_h(ts: list[float], ys: list[float]) -> float:
 
 def soak(minutes: float, every_s: float, warmup_s: float, cwd: Path) -> dict:
     laps = max(1, math.ceil(minutes * 60.0 / LAP_S))
+    from rigcore.bus import free_tcp_port
+
+    # the live view on a port of its own: another run's viz on this machine would otherwise stream into
+    # this one's server (a viz streams to a listener it finds on its port), and its memory would be theirs
     argv = [sys.executable, "-m", "rigcore.cli.scenario", "run", "eight", "--clock", "realtime",
-            "--set", f"path.laps={laps}"]
+            "--set", f"path.laps={laps}", "--set", f"services.viz.grpc_port={free_tcp_port()}"]
     proc = subprocess.Popen(argv, cwd=cwd, env=dict(os.environ, PYTHONPATH=str(REPO)), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
     err: list[str] = []

@@ -13,8 +13,11 @@ from rigcore.config import Range
 class VizSettings(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """``[services.viz]`` of the rig config."""
 
-    scene_rate_hz: Annotated[float, Range(0.1, 1000.0)] = 20.0
-    """Most scene frames per stream per second of sim time [Hz]."""
+    scene_rate_hz: Annotated[float, Range(0.1, 1000.0)] = 10.0
+    """Most scene frames per stream per second of sim time [Hz]. Each frame is a few small chunks, and
+    Rerun's gRPC server keeps a little of every chunk beyond its ``grpc_memory_mib``: at 20 Hz the viz
+    grew about 12 MB an hour with the server and not at all without it (``python -m bench.viz_bench
+    --serve``), at 5 Hz 0.4 MB in six minutes. 10 Hz is 2 cm of the trailer at 0.2 m/s."""
     scalar_rate_hz: Annotated[float, Range(0.1, 1000.0)] = 50.0
     """Most rows per scalar series per second of sim time [Hz]."""
     live: Literal["serve", "viewer", "none"] = "serve"
