@@ -45,6 +45,8 @@ SCENE_PERIOD_NS = 50_000_000
 """The mapper's default scene throttle, 20 Hz [ns]."""
 SCALAR_PERIOD_NS = 20_000_000
 """The mapper's default scalar throttle, 50 Hz [ns]."""
+SERVICE_SCENE_PERIOD_NS = round(1e9 / VizSettings().scene_rate_hz)
+"""The viz service's scene throttle ([services.viz] scene_rate_hz, 10 Hz) [ns]."""
 
 SCENE_ENTITIES = {
     "/scene/vehicle/trailer", "/scene/vehicle/dolly", "/scene/vehicle/truck",
@@ -150,8 +152,8 @@ def last_strip(chunks, entity: str) -> np.ndarray:
     return np.asarray(best, dtype=float)
 
 
-def assert_throttled(rows: Counter, n_ticks: int) -> None:
-    n_scene = buckets(n_ticks, SCENE_PERIOD_NS)
+def assert_throttled(rows: Counter, n_ticks: int, scene_period_ns: int = SCENE_PERIOD_NS) -> None:
+    n_scene = buckets(n_ticks, scene_period_ns)
     n_scalar = buckets(n_ticks, SCALAR_PERIOD_NS)
     for body in ("trailer", "dolly", "truck"):
         assert rows[f"/scene/vehicle/{body}"] == n_scene
@@ -448,7 +450,7 @@ def test_viz_bridge_over_zenoh(tmp_path, vehicle):
     rows, static, _ = read_rrd(cfg.rrd_path, live=True)
     assert SCENE_ENTITIES <= set(rows) and SERIES_ENTITIES <= set(rows)
     assert STATIC_ENTITIES <= static
-    assert_throttled(rows, n)
+    assert_throttled(rows, n, SERVICE_SCENE_PERIOD_NS)
     assert rows["/events"] == 4
 
 
@@ -503,7 +505,7 @@ def test_viz_subprocess_serves_on_loopback_and_closes_rrd_on_sigterm(tmp_path, v
     rows, static, _ = read_rrd(rrd, live=True)
     assert SCENE_ENTITIES <= set(rows) and SERIES_ENTITIES <= set(rows)
     assert "/scene/reference/path" in static
-    assert_throttled(rows, n)
+    assert_throttled(rows, n, SERVICE_SCENE_PERIOD_NS)
     # the real binary, not the `rerun` wrapper script, so there is no child process to leave behind;
     # a live recording has no footer (its manifest would grow the viz for the whole run)
     verify = subprocess.run([str(rerun_cli_path()), "rrd", "verify", "--check-footers", "false", str(rrd)],
