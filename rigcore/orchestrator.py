@@ -563,6 +563,7 @@ def _run_and_summarise(plan: RunPlan, orch: Orchestra, interrupted: list[str]) -
 
             emulated_faults.update(active_faults(cfg, opts.vehicle, opts.mocap))
             progress.say(f"{sc.name}: emulated lab: {describe_faults(emulated_faults)}")
+            extra["logger"] += ["--emulated-faults", json.dumps(emulated_faults)]
         check_agents(router, plan, sorted({plan.topology.processes[n].host for n in remote}))
         alive: set[str] = set()
         lost: list[str] = []

@@ -35,6 +35,13 @@ def test_park_between_trailers_through_both_emulators_passes_close_to_the_direct
     assert s["emulated_faults"]["nxt_emulator"]["preset"] == "paper"
     assert s["emulated_faults"]["nxt_emulator"]["faults"]["steer_backlash_deg"] == 3.0
     assert s["emulated_faults"]["qtm_emulator"] == {"faults": {}}
+    # and the recording keeps them for the report's provenance
+    from rigcore.mcap_io import read_metadata
+    from rigcore.report.analysis import provenance
+    from rigcore.report.data import load_run
+
+    assert json.loads(read_metadata(run_dir / "run.mcap")["run"]["emulated_faults"]) == s["emulated_faults"]
+    assert provenance(load_run(run_dir / "run.mcap"))["emulated_faults"] == s["emulated_faults"]
     cfg = load_rig_config()
     sc = load_scenario("park_between_trailers")
     d = run_scenario(sc, cfg)

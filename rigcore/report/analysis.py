@@ -444,6 +444,7 @@ def provenance(run: RunData) -> dict:
         # a start time no clock gives (year 10000 and on): left out, the raw value stays in the metadata
         started_utc = None
     seed = _int(meta.get("seed"))
+    faults = metadata_json(meta["emulated_faults"]) if meta.get("emulated_faults") else {}
     return {
         "scenario": meta.get("scenario") or (run.scenario.name if run.scenario is not None else ""),
         "scenario_file": meta.get("scenario_file", ""),
@@ -453,6 +454,7 @@ def provenance(run: RunData) -> dict:
         "git_commit": meta.get("git_commit", ""),
         "seed": seed,
         "clock": meta.get("clock", ""),
+        "emulated_faults": faults if isinstance(faults, dict) else {"raw": meta["emulated_faults"]},
         "started_utc": started_utc,
         "host": meta.get("host", ""),
         "rig_id": meta.get("rig_id", ""),

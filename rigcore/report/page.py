@@ -281,6 +281,7 @@ def run_section(r: dict, figures: list[tuple[bytes, str, str]]) -> str:
         ("scenario", p.get("scenario")), ("scenario file (at the run)", p.get("scenario_file")),
         ("attachments", ", ".join(p.get("attachments", []))), ("overrides", " ".join(p.get("overrides", [])) or "none"),
         ("git commit", p.get("git_commit")), ("seed", p.get("seed")), ("clock", p.get("clock")),
+        ("emulated faults", _faults_text(p.get("emulated_faults") or {})),
         ("started (UTC)", p.get("started_utc")), ("host", p.get("host")), ("rig id", p.get("rig_id")),
         ("versions", ", ".join(f"{k} {v}" for k, v in p.get("versions", {}).items())),
     ]))
@@ -291,6 +292,18 @@ def run_section(r: dict, figures: list[tuple[bytes, str, str]]) -> str:
     out.append("<details><summary>Messages per topic</summary>"
                + _table(list(r["topics"].items()), ("topic", "messages")) + "</details>")
     return "\n".join(out)
+
+
+def _faults_text(faults: dict) -> str:
+    """The emulators' faults of the provenance table (``none``: no emulator ran)."""
+    if not faults:
+        return "none (no emulator ran)"
+    try:
+        from drivers.lab import describe_faults
+
+        return describe_faults(faults)
+    except (KeyError, TypeError, AttributeError):
+        return json.dumps(faults)
 
 
 DEFINITIONS = """

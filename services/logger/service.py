@@ -32,6 +32,7 @@ runs directory) is the same line before anything is recorded.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import queue
 import socket
@@ -96,6 +97,8 @@ class RunInfo(msgspec.Struct, frozen=True, kw_only=True):
     """The run was started with ``--force`` over errors of its feasibility analysis."""
     clock: str = ""
     """Clock mode of the run (``lockstep`` or ``realtime``)."""
+    emulated_faults: str = ""
+    """The emulators' faults of the run, as JSON (:func:`drivers.lab.active_faults`); ``""``: none ran."""
 
 
 class LoggerConfig(msgspec.Struct, frozen=True, kw_only=True):
@@ -144,6 +147,7 @@ def run_metadata(cfg: LoggerConfig, started_ns: int) -> dict[str, str]:
         "run_id": info.run_id or "",
         "forced": "true" if info.forced else "false",
         "clock": info.clock,
+        "emulated_faults": info.emulated_faults,
         "started_ns": str(started_ns),
         "host": socket.gethostname(),
         "bus": msgspec.json.encode(cfg.bus).decode(),
@@ -415,6 +419,19 @@ def _scenario_name(path: Path) -> str:
     return name if isinstance(name, str) else path.stem
 
 
+def _faults_json(text: str | None) -> str:
+    """``--emulated-faults``: a JSON object of at most 64 KiB, or ConfigError."""
+    if not text:
+        return ""
+    try:
+        value = json.loads(text) if len(text) <= 65536 else None
+    except ValueError:
+        value = None
+    if not isinstance(value, dict):
+        raise ConfigError("--emulated-faults: a JSON object of at most 64 KiB (what scenario run passes)")
+    return json.dumps(value, sort_keys=True)
+
+
 def config_from_args(args: argparse.Namespace) -> LoggerConfig:
     """Decode the CLI and the files it names; raises :class:`~rigcore.config.ConfigError` naming the field."""
     overrides = parse_set(args.set)
@@ -442,6 +459,7 @@ def config_from_args(args: argparse.Namespace) -> LoggerConfig:
         run_id=check_run_id(args.run_id),
         forced=args.forced,
         clock=args.clock or "",
+        emulated_faults=_faults_json(args.emulated_faults),
     )
     return LoggerConfig(out=args.out, bus=bus, settings=settings, info=info)
 
@@ -462,6 +480,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--clock", help="clock mode of the run, lockstep or realtime (recorded)")
     ap.add_argument("--run-id", help="the run recorded: only its finish ends the file, and the file is finished "
                                      "when the run's orchestrator is gone (set by scenario run)")
+    ap.add_argument("--emulated-faults", metavar="JSON", help="the emulators' faults of the run (recorded)")
     ap.add_argument("--forced", action="store_true",
                     help="the run was started with --force over feasibility errors (recorded)")
     return ap
