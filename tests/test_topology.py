@@ -4,6 +4,7 @@ file or a hostile offer gets is one error naming the part. The runs themselves: 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import pytest
 
@@ -270,3 +271,60 @@ def test_an_unwritable_runs_root_is_refused_when_the_agent_starts(endpoint, tmp_
     a = AgentThread(endpoint, "ctl", blocker / "runs")
     a.thread.join(10)
     assert isinstance(a.error, ConfigError) and "--runs-root" in str(a.error)
+
+
+def test_an_agent_killed_mid_run_is_reported_and_its_process_ends_with_the_run(endpoint, tmp_path):
+    """kill -9 of the agent of ``ctl`` while its controller drives: the controller, bound to the run,
+    drives on and ends with the run; the summary names the lost agent, and nothing is left running."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from bench import netns
+
+    topo = _write(tmp_path, GOOD.replace('vehicle = { host = "veh", backend = "sim" }', 'vehicle = { host = "hub" }')
+                  .replace('mocap = { host = "veh" }', 'mocap = { host = "hub" }'))
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
+    agent = subprocess.Popen([sys.executable, "-m", "rigcore.cli.rig", "agent", "--host", "ctl", "--connect", endpoint,
+                              "--runs-root", str(tmp_path / "agents")], env=env, cwd=tmp_path,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    out: list[str] = []
+    try:
+        netns.wait_line(agent, "waiting for runs", 60, out)
+        run_proc = subprocess.Popen([sys.executable, "-m", "rigcore.cli.scenario", "run", "straight_reverse",
+                                     "--connect", endpoint, "--topology", str(topo), "--clock", "realtime",
+                                     "--set", "services.viz.live=none", "--set", "path.waypoints_m=[[0, 0], [-1.5, 0]]"],
+                                    env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                    start_new_session=True)
+        run_out: list[str] = []
+        netns.wait_line(run_proc, "armed, running", 120, run_out)
+        os.killpg(agent.pid, signal.SIGKILL)
+        agent.wait(10)
+        # the agent's controller, now nobody's child, drives on
+        orphans = [int(p) for p in subprocess.run(["pgrep", "-f", "services.controller .*agent-ctl"],
+                                                  capture_output=True, text=True).stdout.split()]
+        assert orphans
+        run_proc.wait(120)
+    finally:
+        netns.stop(agent)
+    text = "".join(run_out)
+    run_dir = Path(text.strip().splitlines()[-1])
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "goal" and summary["agents_lost"] == ["ctl"], summary
+    assert "the agent of host ctl went during the run" in text
+    # and ends with the run: its orchestrator's token went (bounded wait: a process that is not ours)
+    import time
+
+    def running(pid: int) -> bool:
+        # a zombie has exited (its parent, now init, may not have reaped it yet)
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except (OSError, IndexError):
+            return False
+
+    deadline = time.monotonic() + 10.0
+    while any(running(p) for p in orphans) and time.monotonic() < deadline:
+        time.sleep(0.05)  # polling another process's exit, with a deadline
+    assert not [p for p in orphans if running(p)]
