@@ -29,15 +29,6 @@ SHORT = str(REPO / "tests" / "data" / "short_reverse.toml")
 REPEATS = 3
 QUIET = ("--set", "services.viz.live=none")
 """No live view: on loopback every run's viz would meet on one port (a soak's, a viewer's)."""
-TOPOLOGY = """version = 1
-orchestrator = "hub"
-[processes]
-logger = { host = "hub" }
-viz = { host = "hub" }
-controller = { host = "ctl" }
-vehicle = { host = "veh" }
-mocap = { host = "veh" }
-"""
 
 
 def _env() -> dict[str, str]:
@@ -90,7 +81,7 @@ def run() -> dict:
     with tempfile.TemporaryDirectory(prefix="multihost-bench-") as tmp:
         work = Path(tmp)
         topo = work / "topology.toml"
-        topo.write_text(TOPOLOGY)
+        topo.write_text(netns.TOPOLOGY)
         try:
             lab_cm = netns.lab("bench")
             lab = lab_cm.__enter__()

@@ -21,6 +21,17 @@ from typing import Iterator
 REPO = Path(__file__).resolve().parent.parent
 SUBNET = "10.231.0"
 HUB_IP = f"{SUBNET}.1"
+TOPOLOGY = """version = 1
+orchestrator = "hub"
+[processes]
+logger = { host = "hub" }
+viz = { host = "hub" }
+controller = { host = "ctl" }
+vehicle = { host = "veh" }
+mocap = { host = "veh" }
+"""
+"""The machines' topology of the test and the bench: the router's namespace runs the orchestrator, logger
+and viz; ``ctl`` the controller; ``veh`` the vehicle and the mocap."""
 
 
 class Unavailable(RuntimeError):
@@ -106,17 +117,10 @@ def wait_line(proc: subprocess.Popen, pattern: str, timeout_s: float, sink: list
 
 def stop(proc: subprocess.Popen, timeout_s: float = 10.0) -> int:
     """SIGTERM the process group, SIGKILL after ``timeout_s``; its exit code."""
-    import signal
+    from rigcore.service import reap_groups, terminate_groups
 
-    if proc.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+    terminate_groups([proc])
+    reap_groups([proc], timeout_s)
     return proc.returncode
 
 

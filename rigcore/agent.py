@@ -44,11 +44,11 @@ import msgspec
 import zenoh
 
 from . import msgs
-from .bus import BusConfig, DecodeErrors, Publisher, bus_from, decode_sample, open_session
+from .bus import BusConfig, DecodeErrors, Publisher, bus_from, decode_sample, is_loopback_endpoint, open_session
 from .config import MAX_FILE_BYTES, REPO_ROOT, ConfigError, load_rig_config, parse_set, split_overrides, toml_bytes
 from .keys import Keys
 from .scenario import SCENARIO_SECTIONS, load_scenario
-from .service import RUN_ID, STOP_SIGNALS, service_env
+from .service import RUN_ID, STOP_SIGNALS, reap_groups, service_env, terminate_groups
 from .topology import HOST, check_set
 
 log = logging.getLogger("rigcore.agent")
@@ -243,25 +243,10 @@ class Agent:
             log.info("agent %s: run %s: started %s (pid %d)", self.cfg.host, run_id, p.name, self.children[p.name].pid)
 
     def terminate(self) -> None:
-        for p in self.children.values():
-            if p.poll() is None:
-                for sig in (signal.SIGTERM, signal.SIGCONT):
-                    try:
-                        os.killpg(p.pid, sig)
-                    except ProcessLookupError:
-                        pass
+        terminate_groups(self.children.values())
 
     def reap(self, run_id: str) -> None:
-        deadline = time.monotonic() + STOP_TIMEOUT_S
-        for name, p in self.children.items():
-            try:
-                p.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                p.wait()
+        reap_groups(self.children.values(), STOP_TIMEOUT_S)
         codes = {n: p.returncode for n, p in self.children.items()}
         self.result.exit_codes[run_id] = codes
         log.info("agent %s: run %s ended: %s", self.cfg.host, run_id,
@@ -344,8 +329,7 @@ AGENT_CLAIM_TIMEOUT_S = 2.0
 
 
 def _plain_beyond_loopback(bus: BusConfig) -> bool:
-    return not bus.security.enabled and any(not any(h in ep for h in ("/127.", "/[::1]", "/localhost:"))
-                                            for ep in bus.connect)
+    return not bus.security.enabled and not all(is_loopback_endpoint(ep) for ep in bus.connect)
 
 
 def run(cfg: AgentConfig, stop: threading.Event, ready: threading.Event | None = None) -> AgentResult:

@@ -172,6 +172,11 @@ def open_session(bus: BusConfig) -> zenoh.Session:
         ) from None
 
 
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """An endpoint on this machine's loopback (127.x, ::1, localhost): nothing beyond it can reach it."""
+    return any(h in endpoint for h in ("/127.", "/[::1]", "/localhost:"))
+
+
 def loopback_endpoint(port: int) -> str:
     """``tcp/127.0.0.1:<port>``."""
     return f"tcp/127.0.0.1:{port}"

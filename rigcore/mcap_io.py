@@ -70,10 +70,10 @@ class _RawRecord(NamedTuple):
 class PackedChunkIndexes:
     """The writer's list of chunk indexes, kept as their encoded records in one buffer.
 
-    mcap's ``Writer`` keeps a :class:`ChunkIndex` object per chunk until ``finish`` (an object, its
-    ``__dict__``, nine ints and a dict: about 500 bytes). The logger closes a chunk every flush, four a
-    second, so that was 7 MB an hour of the rig. Encoded, a chunk index is 74 bytes (no message
-    indexes), and ``finish`` writes the same bytes as before. Only ``append`` and iteration are used
+    mcap's ``Writer`` keeps a :class:`ChunkIndex` object per chunk until ``finish`` (an object, nine ints
+    and a dict: about 280 bytes, measured by ``tests/test_logger.py``). The logger closes a chunk every
+    flush, four a second, so that was 4 MB an hour of the rig. Encoded, a chunk index is 74 bytes (no
+    message indexes), and ``finish`` writes the same bytes as before. Only ``append`` and iteration are used
     by the writer (mcap pinned in pyproject.toml; ``tests/test_logger.py`` checks both files equal).
     """
 
@@ -130,7 +130,7 @@ class RunWriter:
         self._writer = Writer(self._stream, chunk_size=chunk_size_bytes, compression=_COMPRESSION[compression],
                               index_types=IndexType.ALL & ~IndexType.MESSAGE)
         self.chunk_indexes = PackedChunkIndexes()
-        """The chunk indexes so far, packed (the writer's own list would grow 500 bytes a chunk)."""
+        """The chunk indexes so far, packed (the writer's own list would grow about 280 bytes a chunk)."""
         self._writer._Writer__chunk_indices = self.chunk_indexes
         self._writer.start(profile=profile, library=LIBRARY)
         self._schema_ids: dict[type[msgs.Msg], int] = {}

@@ -43,7 +43,7 @@ from .config import REPO_ROOT, ConfigError, load_rig_config, load_rig_config_raw
 from .feasibility import check_before_run
 from .keys import Keys
 from .scenario import SCENARIO_SECTIONS, load_scenario, resolve
-from .service import CLOCK_MODES, STOP_SIGNALS, Inbox, now_run_dir, service_env
+from .service import CLOCK_MODES, STOP_SIGNALS, Inbox, now_run_dir, reap_groups, service_env, terminate_groups
 from .topology import DEFAULT_TOPOLOGY, PROCESSES, Topology, load_topology
 
 LOCKSTEP_PARTICIPANTS = ("vehicle", "mocap", "controller")
@@ -278,25 +278,9 @@ class Orchestra:
             return ""
 
     def stop_all(self, timeout_s: float = 10.0) -> None:
-        """SIGTERM every process group (and SIGCONT, so that a stopped one handles it: a SIGSTOPped logger
-        finishes its file), then SIGKILL what is left."""
-        for p in self.procs.values():
-            if p.poll() is None:
-                for sig in (signal.SIGTERM, signal.SIGCONT):
-                    try:
-                        os.killpg(p.pid, sig)
-                    except ProcessLookupError:
-                        pass
-        deadline = time.monotonic() + timeout_s
-        for p in self.procs.values():
-            try:
-                p.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                p.wait()
+        """SIGTERM (and SIGCONT) every process group, then SIGKILL what is left after ``timeout_s``."""
+        terminate_groups(self.procs.values())
+        reap_groups(self.procs.values(), timeout_s)
 
 
 def attach_endpoint(opts: RunOptions, cfg) -> tuple[str, bool]:

@@ -27,6 +27,7 @@ import os
 import queue
 import re
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -468,6 +469,28 @@ def open_service(ctx: Context) -> zenoh.Session:
 def announce(session: zenoh.Session, ctx: Context):
     """Declare the liveliness token: the service is fully wired."""
     return declare_alive(session, ctx.keys, ctx.name)
+
+
+def terminate_groups(procs) -> None:
+    """SIGTERM each running process's group, and SIGCONT (a SIGSTOPped one then handles it: a stopped
+    logger finishes its file)."""
+    for p in procs:
+        if p.poll() is None:
+            for sig in (signal.SIGTERM, signal.SIGCONT):
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p.pid, sig)
+
+
+def reap_groups(procs, timeout_s: float) -> None:
+    """Wait for each process, all within ``timeout_s``; SIGKILL the group of one still there then."""
+    deadline = time.monotonic() + timeout_s
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
 
 
 def service_env() -> dict[str, str]:

@@ -27,15 +27,6 @@ REPO = netns.REPO
 SHORT = str(REPO / "tests" / "data" / "short_reverse.toml")
 LAB_SECURE = REPO / "rig_config" / "lab_secure.toml"
 PORT = 7447
-TOPOLOGY = """version = 1
-orchestrator = "hub"
-[processes]
-logger = { host = "hub" }
-viz = { host = "hub" }
-controller = { host = "ctl" }
-vehicle = { host = "veh" }
-mocap = { host = "veh" }
-"""
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +49,7 @@ def _across(lab, tmp_path: Path, run_args: list[str], bus_args: list[str], schem
     """One ``scenario run`` across the three namespaces; its exit code, summary, run dir and the agents'."""
     endpoint = f"{scheme}/{netns.HUB_IP}:{PORT}"
     topo = tmp_path / "topology.toml"
-    topo.write_text(TOPOLOGY)
+    topo.write_text(netns.TOPOLOGY)
     procs: list[subprocess.Popen] = []
     out: list[str] = []
     try:

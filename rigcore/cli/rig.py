@@ -291,7 +291,7 @@ def cmd_certs(args) -> int:
 
 def cmd_router(args) -> int:
     """The rig's router on its own (the lab's, that runs attach to), secured as the rig config says."""
-    from ..bus import _check_endpoint, host_router
+    from ..bus import _check_endpoint, host_router, is_loopback_endpoint
 
     cfg, _ = _load(args, False)
     sec = cfg.bus.security
@@ -301,7 +301,7 @@ def cmd_router(args) -> int:
         raise ConfigError(str(exc)) from None
     if sec.tls and not args.endpoint.startswith("tls/"):
         raise ConfigError(f"rig router {args.endpoint}: bus.security.tls is on: listen on tls/HOST:PORT")
-    if not sec.enabled and not any(h in args.endpoint for h in ("/127.", "/[::1]", "/localhost:")):
+    if not sec.enabled and not is_loopback_endpoint(args.endpoint):
         print(f"rig router: warning: {args.endpoint} is plain TCP beyond loopback: whoever reaches it can command "
               "the vehicle; secure it (--config rig_config/lab_secure.toml)", file=sys.stderr, flush=True)
     stop = threading.Event()
